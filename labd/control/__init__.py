@@ -1,0 +1,26 @@
+"""Control laws (10)+(26), (29) and the baseline PID, and the paper's stability conditions."""
+
+from labd.control._base import ControlOutput, Controller, OutputLimits
+from labd.control._compact import CompactController
+from labd.control._energy_shaping import (
+    EnergyShapingController,
+    EstimatorKind,
+    ShapingKind,
+    shaping_term,
+)
+from labd.control._estimators import StructuredEstimator, UnstructuredEstimator
+from labd.control._pid import PIDController
+
+__all__ = [
+    "CompactController",
+    "ControlOutput",
+    "Controller",
+    "EnergyShapingController",
+    "EstimatorKind",
+    "OutputLimits",
+    "PIDController",
+    "ShapingKind",
+    "StructuredEstimator",
+    "UnstructuredEstimator",
+    "shaping_term",
+]

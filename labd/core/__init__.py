@@ -1,0 +1,12 @@
+"""Value types and the error tree shared by every layer."""
+
+from labd.core._errors import (
+    ConfigError,
+    LabdError,
+    MeasurementError,
+    ProfileError,
+    ScenarioError,
+)
+from labd.core._types import Measurement, Reference
+
+__all__ = ["ConfigError", "LabdError", "Measurement", "MeasurementError", "ProfileError", "Reference", "ScenarioError"]

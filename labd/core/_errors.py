@@ -1,0 +1,43 @@
+"""labd's error tree.
+
+    LabdError
+    ├── ConfigError (ValueError)        a file or request that cannot be accepted
+    │   ├── ScenarioError               a scenario TOML file; names file and key
+    │   └── ProfileError                a hardware profile TOML file; names file and key
+    └── MeasurementError (ValueError)   a measurement that lacks what a controller needs
+
+Domain errors subclass the builtin they mean, so callers that only know Python still catch them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class LabdError(Exception):
+    """Base of every error labd raises on purpose."""
+
+
+class ConfigError(LabdError, ValueError):
+    """A configuration value cannot be accepted.
+
+    ``source`` names the file (or request), ``key`` the dotted key inside it.
+    """
+
+    def __init__(self, source: str | Path, key: str, problem: str) -> None:
+        self.source = str(source)
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{self.source}: {key}: {problem}" if key else f"{self.source}: {problem}")
+
+
+class ScenarioError(ConfigError):
+    """A scenario file is malformed or names impossible values."""
+
+
+class ProfileError(ConfigError):
+    """A hardware profile is malformed or names impossible values."""
+
+
+class MeasurementError(LabdError, ValueError):
+    """A measurement lacks what the controller needs (e.g. the full state (q, p))."""

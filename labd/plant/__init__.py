@@ -1,0 +1,6 @@
+"""The simulated manipulator: dynamics (2), a stiff integrator, zero-order-hold stepping."""
+
+from labd.plant._dynamics import Derivative, StateRate, StiffRate, derivative, ros2_step
+from labd.plant._plant import INTEGRATORS, IntegratorName, Plant
+
+__all__ = ["INTEGRATORS", "Derivative", "IntegratorName", "Plant", "StateRate", "StiffRate", "derivative", "ros2_step"]

@@ -1,0 +1,167 @@
+"""The simulated manipulator: dynamics (2) stepped in fixed periods with zero-order hold."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from labd.core import Measurement
+from labd.model import Chain, Disturbance, Vector, tip_pose
+from labd.plant._dynamics import StiffRate, derivative, ros2_step
+
+IntegratorName = Literal["ros2", "rk23", "radau"]
+INTEGRATORS: tuple[str, ...] = ("ros2", "rk23", "radau")
+
+
+class Plant:
+    """A simulated soft manipulator with an optional disturbance that switches on mid-run.
+
+    ``step(u, dt)`` holds the bending moment ``u`` [N m] for ``dt`` seconds, as the daemon's
+    loop and the regulators do. The default integrator is labd's ROS2 with at most
+    ``max_step_s`` per sub-step; ``"rk23"`` (scipy's explicit Bogacki-Shampine, the ode23
+    analogue) and ``"radau"`` (scipy's implicit Radau IIA) integrate the same equations,
+    for benchmarks and cross-checks.
+    """
+
+    def __init__(
+        self,
+        chain: Chain,
+        disturbance: Disturbance | None = None,
+        *,
+        q0: Vector | None = None,
+        p0: Vector | None = None,
+        t0: float = 0.0,
+        integrator: IntegratorName = "ros2",
+        max_step_s: float = 2.5e-3,
+        rtol: float = 1e-6,
+        atol: float = 1e-9,
+    ) -> None:
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {integrator!r}; choose from {INTEGRATORS}")
+        if not max_step_s > 0:
+            raise ValueError(f"max_step_s must be positive, got {max_step_s}")
+        self.chain = chain
+        self.disturbance = disturbance if disturbance is not None else Disturbance()
+        self.integrator: IntegratorName = integrator
+        self.max_step_s = max_step_s
+        self.rtol = rtol
+        self.atol = atol
+        self._q = np.zeros(chain.n) if q0 is None else np.array(q0, dtype=np.float64)
+        self._p = np.zeros(chain.n) if p0 is None else np.array(p0, dtype=np.float64)
+        if self._q.shape != (chain.n,) or self._p.shape != (chain.n,):
+            raise ValueError(f"q0 and p0 must have shape ({chain.n},)")
+        self._t = float(t0)
+        self._stiffness_block = chain.stiffness * np.eye(chain.n)
+        self._damping_block = chain.damping * np.eye(chain.n)
+        self._qdot = derivative(chain, self._q, self._p, 0.0, self.disturbance, self._t).qdot
+        self.rhs_evaluations = 0
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s]."""
+        return self._t
+
+    @property
+    def q(self) -> Vector:
+        """Joint angles [rad], shape (n,) (a copy)."""
+        return self._q.copy()
+
+    @property
+    def p(self) -> Vector:
+        """Joint momenta [N m s], shape (n,) (a copy)."""
+        return self._p.copy()
+
+    @property
+    def qdot(self) -> Vector:
+        """Joint rates [rad/s], shape (n,) (a copy)."""
+        return self._qdot.copy()
+
+    @property
+    def theta(self) -> float:
+        """Tip rotation ``sum q`` [rad]."""
+        return float(self._q.sum())
+
+    @property
+    def theta_dot(self) -> float:
+        """Tip rotation rate [rad/s]."""
+        return float(self._qdot.sum())
+
+    def tip(self) -> tuple[float, float]:
+        """Tip position (x, y) [m] in the bending plane."""
+        pose = tip_pose(self.chain, self._q)
+        return pose.x, pose.y
+
+    def measurement(self, phi: float = 0.0) -> Measurement:
+        """The full-state measurement a simulated plant can give (Assumption 1)."""
+        return Measurement(
+            theta=self.theta, theta_dot=self.theta_dot, phi=phi, q=self.q, p=self.p
+        )
+
+    def set_disturbance(self, disturbance: Disturbance) -> None:
+        """Replace the disturbance (takes effect from its own onset time)."""
+        self.disturbance = disturbance
+
+    def step(self, u: float, dt: float) -> None:
+        """Advance ``dt`` seconds holding the input at ``u`` (zero-order hold)."""
+        if not (math.isfinite(u) and math.isfinite(dt)) or dt <= 0:
+            raise ValueError(f"step needs finite u and dt > 0, got u = {u}, dt = {dt}")
+        t_end = self._t + dt
+        onset = self.disturbance.onset_s
+        # The onset is a discontinuity: end a sub-interval on it, never step across it.
+        if self.disturbance.kind != "none" and self._t < onset < t_end:
+            self._advance(u, onset)
+        self._advance(u, t_end)
+
+    def _advance(self, u: float, t_end: float) -> None:
+        if self.integrator == "ros2":
+            span = t_end - self._t
+            steps = max(1, math.ceil(span / self.max_step_s - 1e-9))
+            h = span / steps
+            n, chain, disturbance = self.chain.n, self.chain, self.disturbance
+
+            K, D = self._stiffness_block, self._damping_block
+
+            def rhs(t: float, y: Vector) -> StiffRate:
+                f = derivative(chain, y[:n], y[n:], u, disturbance, t)
+                return StiffRate(np.concatenate([f.qdot, f.pdot]), f.M, K, D)
+
+            y, t = np.concatenate([self._q, self._p]), self._t
+            for _ in range(steps):
+                y = ros2_step(rhs, y, t, h, n)
+                t += h
+            self.rhs_evaluations += 2 * steps
+            self._q, self._p = y[:n].copy(), y[n:].copy()
+        else:
+            self._advance_scipy(u, t_end)
+        self._t = t_end
+        self._qdot = derivative(self.chain, self._q, self._p, u, self.disturbance, t_end).qdot
+
+    def _advance_scipy(self, u: float, t_end: float) -> None:
+        n = self.chain.n
+        # Evaluate d at the interval's end side of any onset: step() already split there.
+        t_mid = 0.5 * (self._t + t_end)
+        active = self.disturbance.active(t_mid)
+
+        def rhs(t: float, y: Vector) -> Vector:
+            f = derivative(
+                self.chain, y[:n], y[n:], u, self.disturbance, t_mid if active else -math.inf
+            )
+            return np.concatenate([f.qdot, f.pdot])
+
+        method = "RK23" if self.integrator == "rk23" else "Radau"
+        solution = solve_ivp(
+            rhs,
+            (self._t, t_end),
+            np.concatenate([self._q, self._p]),
+            method=method,
+            rtol=self.rtol,
+            atol=self.atol,
+        )
+        if not solution.success:
+            raise RuntimeError(f"{method} failed: {solution.message}")
+        self.rhs_evaluations += int(solution.nfev)
+        self._q = solution.y[:n, -1].copy()
+        self._p = solution.y[n:, -1].copy()
