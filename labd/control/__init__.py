@@ -10,6 +10,7 @@ from labd.control._energy_shaping import (
 )
 from labd.control._estimators import StructuredEstimator, UnstructuredEstimator
 from labd.control._pid import PIDController
+from labd.control._stability import StabilityCheck, check_stability
 
 __all__ = [
     "CompactController",
@@ -20,7 +21,9 @@ __all__ = [
     "OutputLimits",
     "PIDController",
     "ShapingKind",
+    "StabilityCheck",
     "StructuredEstimator",
     "UnstructuredEstimator",
+    "check_stability",
     "shaping_term",
 ]

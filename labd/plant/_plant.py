@@ -35,7 +35,7 @@ class Plant:
         p0: Vector | None = None,
         t0: float = 0.0,
         integrator: IntegratorName = "ros2",
-        max_step_s: float = 2.5e-3,
+        max_step_s: float = 1e-3,
         rtol: float = 1e-6,
         atol: float = 1e-9,
     ) -> None:

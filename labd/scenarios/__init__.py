@@ -1,5 +1,32 @@
 """Scenarios: closed-loop simulations of the paper's experiments, their files and reports."""
 
 from labd.scenarios._closed_loop import SolverName, Trajectory, simulate
+from labd.scenarios._files import PaperClaim, Scenario, load_scenario
+from labd.scenarios._metrics import curvature_deviation, overshoot_pct, settling_time_s, summarise
+from labd.scenarios._reproduce import (
+    ReproductionRow,
+    format_table,
+    paper_scenarios_dir,
+    reproduce,
+)
+from labd.scenarios._run import ScenarioResult, run_scenario, write_outputs
 
-__all__ = ["SolverName", "Trajectory", "simulate"]
+__all__ = [
+    "PaperClaim",
+    "ReproductionRow",
+    "Scenario",
+    "ScenarioResult",
+    "SolverName",
+    "Trajectory",
+    "curvature_deviation",
+    "format_table",
+    "load_scenario",
+    "overshoot_pct",
+    "paper_scenarios_dir",
+    "reproduce",
+    "run_scenario",
+    "settling_time_s",
+    "simulate",
+    "summarise",
+    "write_outputs",
+]

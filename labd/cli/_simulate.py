@@ -1,0 +1,63 @@
+"""``labd simulate`` and ``labd reproduce``: offline runs of scenario files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from labd.core import ConfigError
+from labd.scenarios import (
+    format_table,
+    load_scenario,
+    paper_scenarios_dir,
+    reproduce,
+    run_scenario,
+    write_outputs,
+)
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``simulate`` and ``reproduce`` sub-commands."""
+    simulate = subparsers.add_parser(
+        "simulate", help="run one scenario file offline, as fast as the machine allows"
+    )
+    simulate.add_argument("scenario", type=Path, help="scenario TOML file")
+    simulate.add_argument("--out", type=Path, required=True, help="output folder")
+    simulate.set_defaults(handler=_simulate)
+    again = subparsers.add_parser(
+        "reproduce", help="run one scenario per panel of the paper's simulation figures"
+    )
+    again.add_argument("--out", type=Path, default=None, help="also write each run's outputs")
+    again.add_argument("--scenarios", type=Path, default=None,
+                       help=f"scenario folder (default {paper_scenarios_dir()})")
+    again.add_argument("--workers", type=int, default=2, help="parallel simulations")
+    again.set_defaults(handler=_reproduce)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(args.scenario)
+    except ConfigError as exc:
+        print(f"labd simulate: {exc}", file=sys.stderr)
+        return 2
+    result = run_scenario(scenario)
+    write_outputs(result, args.out)
+    print(json.dumps({k: result.summary[k] for k in (
+        "overshoot_pct", "settling_time_s", "final_theta_rad", "estimate_final", "solver_wall_s"
+    )}))
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    try:
+        rows = reproduce(args.scenarios, args.out, workers=args.workers)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"labd reproduce: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(rows))
+    failed = [r for r in rows if not r.agrees]
+    print(f"\n{len(rows) - len(failed)} of {len(rows)} reported quantities agree with the paper")
+    return 1 if failed else 0
