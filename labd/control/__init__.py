@@ -1,6 +1,6 @@
 """Control laws (10)+(26), (29) and the baseline PID, and the paper's stability conditions."""
 
-from labd.control._base import ControlOutput, Controller, OutputLimits
+from labd.control._base import Controller, ControlOutput, OutputLimits
 from labd.control._compact import CompactController
 from labd.control._energy_shaping import (
     EnergyShapingController,

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labd.control._base import ControlOutput, Controller, OutputLimits
+from labd.control._base import Controller, ControlOutput, OutputLimits
 from labd.core import Measurement, Reference
 from labd.model import Vector
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from labd.control._base import ControlOutput, Controller, OutputLimits
+from labd.control._base import Controller, ControlOutput, OutputLimits
 from labd.control._estimators import StructuredEstimator, UnstructuredEstimator
 from labd.core import Measurement, MeasurementError, Reference
 from labd.model import Chain, Disturbance, Vector

@@ -75,7 +75,7 @@ def check_stability(
         real_bound = c + 3 * math.sqrt(c / km)
         D2 = 6 * c
         radicand = D0**2 - D2 * (4 * D0 + 3 / km) / 12
-        if D0 <= real_bound or radicand < 0:
+        if real_bound >= D0 or radicand < 0:
             checks.append(StabilityCheck(
                 "Corollary 1 / (35)", False,
                 f"(35) has no real solutions: needs D0 > k2 mT + 3 sqrt(k2 mT / km) = "

@@ -9,4 +9,12 @@ from labd.core._errors import (
 )
 from labd.core._types import Measurement, Reference
 
-__all__ = ["ConfigError", "LabdError", "Measurement", "MeasurementError", "ProfileError", "Reference", "ScenarioError"]
+__all__ = [
+    "ConfigError",
+    "LabdError",
+    "Measurement",
+    "MeasurementError",
+    "ProfileError",
+    "Reference",
+    "ScenarioError",
+]

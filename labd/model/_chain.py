@@ -188,7 +188,7 @@ def hamiltonian(chain: Chain, q: Vector, p: Vector) -> float:
 
 def hamiltonian_gradient_q(chain: Chain, q: Vector, p: Vector) -> Vector:
     """``dH/dq`` at fixed p: ``-1/2 qdot^T (dM/dq) qdot + k q`` with ``qdot = M^-1 p``."""
-    qdot = np.linalg.solve(mass_matrix(chain, q), p)
+    qdot: Vector = np.linalg.solve(mass_matrix(chain, q), p).astype(np.float64)
     return -velocity_quadratic(chain, q, qdot) + chain.stiffness * q
 
 

@@ -3,4 +3,13 @@
 from labd.plant._dynamics import Derivative, StateRate, StiffRate, derivative, ros2_step
 from labd.plant._plant import INTEGRATORS, IntegratorName, Plant
 
-__all__ = ["INTEGRATORS", "Derivative", "IntegratorName", "Plant", "StateRate", "StiffRate", "derivative", "ros2_step"]
+__all__ = [
+    "INTEGRATORS",
+    "Derivative",
+    "IntegratorName",
+    "Plant",
+    "StateRate",
+    "StiffRate",
+    "derivative",
+    "ros2_step",
+]

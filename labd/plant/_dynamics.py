@@ -41,7 +41,7 @@ def derivative(
 ) -> Derivative:
     """Right-hand side of (2) for input ``u`` [N m] at time ``t`` [s]."""
     M = mass_matrix(chain, q)
-    qdot = np.linalg.solve(M, p)
+    qdot: Vector = np.linalg.solve(M, p).astype(np.float64)
     dH_dq = -velocity_quadratic(chain, q, qdot) + chain.stiffness * q
     pdot = -dH_dq - chain.damping * qdot + u - disturbance.vector(chain, q, t)
     return Derivative(qdot=qdot, pdot=pdot, M=M)

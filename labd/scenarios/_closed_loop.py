@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from labd.control import ControlOutput, Controller
+from labd.control import Controller, ControlOutput
 from labd.core import Measurement, Reference
 from labd.model import Chain, Disturbance, Matrix, Vector, mass_matrix, velocity_quadratic
 from labd.plant import Plant, StateRate, StiffRate, ros2_step
@@ -75,7 +75,7 @@ class _Recorder:
 
 def _measure(chain: Chain, q: Vector, p: Vector) -> tuple[Measurement, Vector, Matrix]:
     M = mass_matrix(chain, q)
-    qdot = np.linalg.solve(M, p)
+    qdot: Vector = np.linalg.solve(M, p).astype(np.float64)
     m = Measurement(theta=float(q.sum()), theta_dot=float(qdot.sum()), q=q, p=p)
     return m, qdot, M
 
@@ -158,7 +158,7 @@ def simulate(
 
 
 def _time_grid(duration_s: float, period_s: float, disturbance: Disturbance) -> list[float]:
-    count = int(round(duration_s / period_s))
+    count = round(duration_s / period_s)
     grid = [i * period_s for i in range(count + 1)]
     onset = disturbance.onset_s
     if disturbance.kind != "none" and 0.0 < onset < duration_s and not any(
@@ -205,7 +205,7 @@ def _simulate_sampled(
     controller.reset(plant.measurement())
     recorder = _Recorder()
     started = time.perf_counter()
-    for _ in range(int(round(duration_s / period_s))):
+    for _ in range(round(duration_s / period_s)):
         m = plant.measurement()
         out = controller.update(plant.t, period_s, m, reference)
         recorder.add(plant.t, m, out)

@@ -1,6 +1,7 @@
 """Scenario files, `labd simulate` and `labd reproduce` as a user runs them."""
 
 import csv
+import itertools
 import json
 from pathlib import Path
 
@@ -60,7 +61,8 @@ def test_simulate_writes_trajectory_summary_and_panels(tmp_path, capsys) -> None
         rows = list(csv.DictReader(handle))
     assert {"t", "theta", "theta_dot", "u", "estimate", "q1", "q2", "q3"} <= set(rows[0])
     times = [float(r["t"]) for r in rows]
-    assert times[-1] == pytest.approx(1.0) and max(b - a for a, b in zip(times, times[1:])) <= 0.025
+    assert times[-1] == pytest.approx(1.0)
+    assert max(b - a for a, b in itertools.pairwise(times)) <= 0.025
     summary = json.loads((out / "summary.json").read_text())
     for key in ("overshoot_pct", "settling_time_s", "final_theta_rad", "estimate_final",
                 "solver_wall_s"):
@@ -78,7 +80,8 @@ def test_reproduce_matches_every_number_the_paper_reports(tmp_path) -> None:
     assert reported[("fig2b_pid_ki10", "overshoot_pct")] == pytest.approx(8.7, abs=0.5)
     assert reported[("fig3b_pid_ki20", "overshoot_pct")] == pytest.approx(25.4, abs=0.5)
     assert reported[("fig3a_es_alpha20", "estimate_final")] == pytest.approx(-10, rel=0.02)
-    assert {p.name for p in tmp_path.iterdir()} == {p.stem for p in paper_scenarios_dir().glob("*.toml")}
+    shipped = {p.stem for p in paper_scenarios_dir().glob("*.toml")}
+    assert {p.name for p in tmp_path.iterdir()} == shipped
 
 
 def test_reproduce_reports_a_disagreement(tmp_path, capsys) -> None:
