@@ -63,6 +63,8 @@ class Chain:
     # Derived once: a[k, i] lever of link i for mass k, and c_ij = sum_k m_k a[k,i] a[k,j].
     lever: Matrix = field(init=False, repr=False, compare=False)
     coupling: Matrix = field(init=False, repr=False, compare=False)
+    # T, lower-triangular ones: phi = T q. Matrix products beat flipped cumsums on 3x3.
+    lower_ones: Matrix = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         lengths = np.asarray(self.lengths, dtype=np.float64).reshape(-1)
@@ -82,6 +84,7 @@ class Chain:
         object.__setattr__(self, "masses", masses)
         object.__setattr__(self, "lever", lever)
         object.__setattr__(self, "coupling", coupling)
+        object.__setattr__(self, "lower_ones", np.tril(np.ones((n, n))))
 
     @property
     def n(self) -> int:
@@ -152,14 +155,11 @@ def mass_matrix(chain: Chain, q: Vector) -> Matrix:
 
     Shape (n, n), symmetric positive definite.
     """
-    phi = absolute_angles(q)
+    T = chain.lower_ones
+    phi = T @ q
     m_phi = chain.coupling * np.cos(phi[:, None] - phi[None, :])
-    # T^T X T with T lower-triangular ones: reverse cumulative sums over both axes.
-    return _reverse_cumsum(_reverse_cumsum(m_phi, axis=0), axis=1)
-
-
-def _reverse_cumsum(x: Matrix, axis: int) -> Matrix:
-    return np.flip(np.cumsum(np.flip(x, axis=axis), axis=axis), axis=axis)
+    result: Matrix = T.T @ m_phi @ T
+    return result
 
 
 def velocity_quadratic(chain: Chain, q: Vector, qdot: Vector) -> Vector:
@@ -169,11 +169,12 @@ def velocity_quadratic(chain: Chain, q: Vector, qdot: Vector) -> Vector:
     ``w^T (dM_phi/dphi_l) w = -2 w_l (S w)_l`` and ``dphi_l/dq_k = 1`` for ``l >= k``,
     so the result is ``-T^T (w * (S w))``.
     """
-    phi = absolute_angles(q)
-    w = np.cumsum(qdot)
+    T = chain.lower_ones
+    phi = T @ q
+    w = T @ qdot
     s = chain.coupling * np.sin(phi[:, None] - phi[None, :])
-    g = w * (s @ w)
-    return -np.cumsum(g[::-1])[::-1]
+    result: Vector = -(T.T @ (w * (s @ w)))
+    return result
 
 
 def potential_energy(chain: Chain, q: Vector) -> float:

@@ -12,7 +12,7 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import fsolve
 
-from labd.model._chain import Chain, Vector, absolute_angles
+from labd.model._chain import Chain, Vector
 
 DisturbanceKind = Literal["none", "tip_moment", "tip_force", "gravity"]
 Mounting = Literal["up", "down"]
@@ -30,8 +30,9 @@ def tip_force_direction(chain: Chain, q: Vector) -> Vector:
     ``d = P f`` is the gradient of ``-P y_tip``: ``P < 0`` pushes the tip towards the base
     (a tip mass with the robot pointing up), which bends a bent robot further.
     """
-    terms = chain.lengths * np.sin(absolute_angles(q))
-    return np.cumsum(terms[::-1])[::-1]
+    T = chain.lower_ones
+    result: Vector = T.T @ (chain.lengths * np.sin(T @ q))
+    return result
 
 
 def gravity_direction(chain: Chain, q: Vector) -> Vector:
@@ -42,8 +43,9 @@ def gravity_direction(chain: Chain, q: Vector) -> Vector:
     against the bending direction ("up" mounting); ``d0 = -g`` pulls along it ("down").
     """
     moment_arm = chain.masses @ chain.lever  # sum_k m_k a[k, j]
-    terms = moment_arm * np.cos(absolute_angles(q))
-    return np.cumsum(terms[::-1])[::-1]
+    T = chain.lower_ones
+    result: Vector = T.T @ (moment_arm * np.cos(T @ q))
+    return result
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,175 @@
+"""``labd probe-tracker URL [--frames N]``: connect to an NDI Aurora and print its frames.
+
+One JSON object per line and per handle of every new frame::
+
+    {"frame": 1000, "handle": 10, "status": "valid", "quat_wxyz": [...], "pos_mm": [...],
+     "theta_rad": 0.52, "phi_rad": 0.79, "port_status": 49, "out_of_volume": false,
+     "system_status": 0}
+
+``quat_wxyz``, ``pos_mm``, ``theta_rad`` and ``phi_rad`` are null unless the handle is valid.
+The angles are relative to the field generator's z-axis, or with ``--register`` to the
+first valid frame (the manipulator held straight). Errors go to stderr in words; the exit
+code is 1 for a tracker or port error, 2 for bad arguments (argparse).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from typing import Any, TextIO
+
+from labd.hardware import (
+    AuroraDriver,
+    AuroraError,
+    AuroraSettings,
+    HandleStatus,
+    HandleTransform,
+    PortStatus,
+    TrackerSample,
+    TransportError,
+    open_transport,
+)
+from labd.model import BaseFrame, bending_angles, register_base_frame
+
+_SUBCOMMAND = "probe-tracker"
+
+
+def register(subparsers: Any) -> None:
+    """Add ``probe-tracker`` to the ``labd`` sub-command parsers."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        _SUBCOMMAND,
+        help="connect to an NDI Aurora and print its frames as JSON lines",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    parser.add_argument(
+        "url", help="serial port: device path, pty, socket://host:port (pyserial URL)"
+    )
+    parser.add_argument(
+        "--frames",
+        type=_non_negative_int,
+        default=0,
+        metavar="N",
+        help="stop after N frames (default 0: until interrupted)",
+    )
+    parser.add_argument(
+        "--baud",
+        type=int,
+        default=115200,
+        choices=(9600, 19200, 38400, 57600, 115200, 230400),
+        help="speed to switch to with COMM after INIT (default 115200)",
+    )
+    parser.add_argument(
+        "--format",
+        choices=("bx", "tx"),
+        default="bx",
+        dest="reply_format",
+        help="tracking replies to ask for (default bx)",
+    )
+    parser.add_argument(
+        "--register",
+        action="store_true",
+        help="take the first valid frame as the undeflected pose (the base frame)",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="give up when no new frame arrives for S seconds (default 5); also bounds the "
+        "wait for RESET after a serial break",
+    )
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
+    """Run the probe; returns the exit code (0 ok, 1 tracker or port error)."""
+    out = out or sys.stdout
+    err = err or sys.stderr
+    try:
+        asyncio.run(
+            probe(
+                args.url,
+                frames=args.frames,
+                settings=AuroraSettings(
+                    baudrate=args.baud,
+                    reply_format=args.reply_format,
+                    reset_timeout_s=min(args.timeout, AuroraSettings.reset_timeout_s),
+                ),
+                register=args.register,
+                timeout_s=args.timeout,
+                out=out,
+            )
+        )
+    except (AuroraError, TransportError) as exc:
+        print(f"labd {_SUBCOMMAND}: {args.url}: {exc}", file=err)
+        return 1
+    return 0
+
+
+async def probe(
+    url: str,
+    *,
+    frames: int,
+    settings: AuroraSettings,
+    register: bool,
+    timeout_s: float,
+    out: TextIO,
+) -> None:
+    """Connect, start tracking and write ``frames`` new frames (0: forever) to ``out``."""
+    transport = await open_transport(url)
+    base: BaseFrame | None = None
+    printed = 0
+    async with AuroraDriver(transport, settings) as driver:
+        while frames == 0 or printed < frames:
+            sample = await driver.next_sample(timeout_s)
+            if register and base is None:
+                base = _register_from(sample)
+            for handle in sample.handles:
+                out.write(json.dumps(frame_record(sample, handle, base)) + "\n")
+            out.flush()
+            printed += 1
+
+
+def frame_record(
+    sample: TrackerSample, handle: HandleTransform, base: BaseFrame | None = None
+) -> dict[str, Any]:
+    """Build the JSON object of one handle in one sample."""
+    record: dict[str, Any] = {
+        "frame": handle.frame if handle.frame is not None else sample.frame,
+        "handle": handle.handle,
+        "status": handle.status.name.lower(),
+        "quat_wxyz": None,
+        "pos_mm": None,
+        "theta_rad": None,
+        "phi_rad": None,
+        "port_status": None if handle.port_status is None else int(handle.port_status),
+        "out_of_volume": bool(
+            handle.port_status is not None and handle.port_status & PortStatus.OUT_OF_VOLUME
+        ),
+        "system_status": int(sample.system_status),
+    }
+    if handle.status is HandleStatus.VALID and handle.quat_wxyz is not None:
+        theta, phi = bending_angles(handle.quat_wxyz, base)
+        record.update(
+            quat_wxyz=list(handle.quat_wxyz),
+            pos_mm=list(handle.pos_mm or ()),
+            theta_rad=theta,
+            phi_rad=phi,
+        )
+    return record
+
+
+def _register_from(sample: TrackerSample) -> BaseFrame | None:
+    for handle in sample.handles:
+        if handle.status is HandleStatus.VALID and handle.quat_wxyz is not None:
+            return register_base_frame(handle.quat_wxyz, origin_mm=handle.pos_mm or (0, 0, 0))
+    return None
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value

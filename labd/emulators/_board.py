@@ -1,0 +1,448 @@
+"""The mbed regulator board from the board's side (docs/board-protocol.md), on a pseudo-terminal.
+
+:class:`BoardFirmware` is the firmware without I/O: bytes in, reply bytes out, time from an
+injected clock; it implements every rule of the protocol, the watchdog included.
+:class:`RegulatorBank` is the three proportional regulators: each chamber's pressure follows
+its regulator's steady pressure with a first-order lag. :class:`BoardEmulator` serves the
+firmware on a pty from its own thread, so the watchdog keeps time even when the host's event
+loop is frozen, as the real board's would.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import math
+import os
+import select
+import threading
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from labd.hardware import RegulatorCalibration
+from labd.hardware.board import (
+    FULL_SCALE_MV,
+    PROTOCOL_VERSION,
+    Ack,
+    BoardState,
+    ClearFaults,
+    Configure,
+    Fault,
+    FaultReport,
+    FrameError,
+    FrameSplitter,
+    Heartbeat,
+    HostMessage,
+    MalformedFrame,
+    Nak,
+    NakReason,
+    SetVoltages,
+    Status,
+    Vent,
+    encode,
+)
+from labd.model import Vector
+
+DEFAULT_WATCHDOG_TIMEOUT_MS = 200
+MIN_WATCHDOG_TIMEOUT_MS = 10
+MAX_WATCHDOG_TIMEOUT_MS = 10_000
+
+Millivolts = tuple[int, int, int]
+_VENTED: Millivolts = (0, 0, 0)
+
+
+class RegulatorBank:
+    """Three regulators whose chamber pressures lag their commands to first order.
+
+    ``dP/dt = (P_ss(v) - P) / tau`` with ``P_ss`` the calibration's steady pressure at the
+    output voltage ``v``. Between voltage changes the solution is exact:
+    ``P(t) = P_ss + (P(t0) - P_ss) exp(-(t - t0) / tau)``. Thread-safe: the board thread sets
+    voltages, the bench thread reads pressures.
+
+    Args:
+        calibration: the regulators' volts -> bar characteristic.
+        time_constant_s: ``tau`` [s].
+        t0: time [s] of the initial state (all vented).
+    """
+
+    def __init__(
+        self, calibration: RegulatorCalibration, time_constant_s: float, t0: float = 0.0
+    ) -> None:
+        if not (math.isfinite(time_constant_s) and time_constant_s > 0):
+            raise ValueError(f"time constant must be positive, got {time_constant_s}")
+        self.calibration = calibration
+        self.time_constant_s = time_constant_s
+        self._lock = threading.Lock()
+        self._t0 = t0
+        self._p0: Vector = np.zeros(3)
+        self._target: Vector = np.zeros(3)
+
+    def set_volts(self, volts: tuple[float, float, float], t: float) -> None:
+        """Change the outputs to ``volts`` [V] at time ``t`` [s]."""
+        with self._lock:
+            self._p0 = self._at(t)
+            self._t0 = max(t, self._t0)
+            self._target = self.calibration.pressures_bar(volts)
+
+    def pressures_bar(self, t: float) -> Vector:
+        """Chamber pressures ``(P0, P1, P2)`` [bar] at time ``t`` [s], shape (3,)."""
+        with self._lock:
+            return self._at(t)
+
+    def steady_pressures_bar(self) -> Vector:
+        """Where the pressures are heading [bar], shape (3,)."""
+        with self._lock:
+            return self._target.copy()
+
+    def _at(self, t: float) -> Vector:
+        decay = math.exp(-max(0.0, t - self._t0) / self.time_constant_s)
+        return np.asarray(self._target + (self._p0 - self._target) * decay, dtype=np.float64)
+
+
+@dataclass
+class FirmwareCounters:
+    """What the emulated firmware has seen, for tests and diagnostics."""
+
+    frames: int = 0
+    bad_frames: int = 0
+    acks: int = 0
+    naks: int = 0
+    watchdog_trips: int = 0
+
+
+class BoardFirmware:
+    """The board's firmware as docs/board-protocol.md specifies it, without I/O.
+
+    Call :meth:`receive` with bytes from the host and send back what it returns; call
+    :meth:`poll` whenever the clock passes :attr:`watchdog_deadline` and send what it returns.
+    ``on_outputs(volts, t)`` is called whenever the outputs change.
+
+    Attributes:
+        last_fed_at: clock time [s] the watchdog was last fed (None: never since boot).
+        vented_at: clock time [s] of the last watchdog trip (None: none yet).
+    """
+
+    def __init__(
+        self,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        on_outputs: Callable[[tuple[float, float, float], float], None] | None = None,
+    ) -> None:
+        self._clock = clock
+        self._on_outputs = on_outputs
+        self.counters = FirmwareCounters()
+        self._splitter = FrameSplitter()
+        self.state = BoardState.TRIPPED
+        self.faults = Fault.POWER_ON
+        self.millivolts: Millivolts = _VENTED
+        self.watchdog_timeout_ms = DEFAULT_WATCHDOG_TIMEOUT_MS
+        self.watchdog_deadline: float | None = None
+        self.last_fed_at: float | None = None
+        self.vented_at: float | None = None
+        self._booted_at = clock()
+        self._tx_seq = 0
+
+    def boot(self) -> bytes:
+        """Power on: vented, TRIPPED with POWER_ON; returns the unsolicited FAULT report."""
+        now = self._clock()
+        self._booted_at = now
+        self._tx_seq = 0
+        self._splitter = FrameSplitter()
+        self.state, self.faults = BoardState.TRIPPED, Fault.POWER_ON
+        self.watchdog_timeout_ms = DEFAULT_WATCHDOG_TIMEOUT_MS
+        self.watchdog_deadline = None
+        self.last_fed_at = None
+        self._drive(_VENTED, now)
+        return self._frame(FaultReport, Fault.POWER_ON, self.state, self.faults, 0)
+
+    # -- host bytes in, board bytes out -----------------------------------------------------
+
+    def receive(self, data: bytes) -> bytes:
+        """Process bytes from the host; returns the replies to send back."""
+        out = bytearray(self.poll())  # a trip that is due happens before new commands count
+        for item in self._splitter.feed(data):
+            if isinstance(item, MalformedFrame) and item.seq is not None and item.nak_reason:
+                out += self._nak_seq(item.seq, NakReason(item.nak_reason))
+                continue
+            if isinstance(item, FrameError):
+                self.counters.bad_frames += 1  # no trustworthy seq: silence, the host retries
+                continue
+            self.counters.frames += 1
+            if isinstance(item, SetVoltages | Vent | Heartbeat | Configure | ClearFaults):
+                out += self._execute(item)
+            else:
+                self.counters.bad_frames += 1  # a board message sent to the board
+        return bytes(out)
+
+    def poll(self) -> bytes:
+        """Trip the watchdog if its deadline has passed; returns the FAULT report, if any."""
+        now = self._clock()
+        if self.watchdog_deadline is None or now < self.watchdog_deadline:
+            return b""
+        since_ms = round((now - (self.last_fed_at or self._booted_at)) * 1000)
+        self.counters.watchdog_trips += 1
+        self.vented_at = now
+        return self._trip(Fault.WATCHDOG, now, since_ms)
+
+    def trip_internal(self) -> bytes:
+        """Simulate a firmware-detected fault (e.g. a DAC write failing)."""
+        now = self._clock()
+        since = (now - self.last_fed_at) if self.last_fed_at is not None else 0.0
+        return self._trip(Fault.INTERNAL, now, round(since * 1000))
+
+    # -- the protocol's rules ----------------------------------------------------------------
+
+    def _execute(self, command: HostMessage) -> bytes:
+        now = self._clock()
+        match command:
+            case SetVoltages(millivolts=mv):
+                if self.state is BoardState.TRIPPED:
+                    return self._nak(command, NakReason.TRIPPED)
+                if any(not 0 <= x <= FULL_SCALE_MV for x in mv):
+                    return self._nak(command, NakReason.OUT_OF_RANGE)
+                self.state = BoardState.ACTIVE
+                self._drive(mv, now)
+                self._feed(now)
+            case Vent():
+                if self.state is not BoardState.TRIPPED:
+                    self.state = BoardState.VENTED
+                self._drive(_VENTED, now)
+                self._feed(now)
+            case Heartbeat():
+                # While pressurised only fresh set-points keep the chambers up.
+                if self.millivolts == _VENTED:
+                    self._feed(now)
+                return self._status(command, now)
+            case Configure(watchdog_timeout_ms=ms):
+                if self.millivolts != _VENTED:
+                    return self._nak(command, NakReason.NOT_VENTED)
+                if not MIN_WATCHDOG_TIMEOUT_MS <= ms <= MAX_WATCHDOG_TIMEOUT_MS:
+                    return self._nak(command, NakReason.OUT_OF_RANGE)
+                self.watchdog_timeout_ms = ms
+                self._feed(now)
+            case ClearFaults():
+                self.faults = Fault.NONE
+                if self.state is BoardState.TRIPPED:
+                    self.state = BoardState.VENTED
+                self._feed(now)
+        self.counters.acks += 1
+        return self._frame(Ack, command.seq, self.state, self.faults, self.millivolts)
+
+    def _feed(self, now: float) -> None:
+        self.last_fed_at = now
+        # The watchdog runs whenever it has something to guard: not while tripped.
+        tripped = self.state is BoardState.TRIPPED
+        self.watchdog_deadline = None if tripped else now + self.watchdog_timeout_ms / 1000
+
+    def _trip(self, fault: Fault, now: float, since_ms: int) -> bytes:
+        self.faults |= fault
+        self.state = BoardState.TRIPPED
+        self.watchdog_deadline = None
+        self._drive(_VENTED, now)
+        return self._frame(FaultReport, fault, self.state, self.faults, min(since_ms, 0xFFFF))
+
+    def _drive(self, mv: Millivolts, now: float) -> None:
+        changed = mv != self.millivolts
+        self.millivolts = mv
+        if changed and self._on_outputs is not None:
+            self._on_outputs((mv[0] / 1000, mv[1] / 1000, mv[2] / 1000), now)
+
+    def _nak(self, command: HostMessage, reason: NakReason) -> bytes:
+        return self._nak_seq(command.seq, reason)
+
+    def _nak_seq(self, seq: int, reason: NakReason) -> bytes:
+        self.counters.naks += 1
+        return self._frame(Nak, seq, reason, self.state, self.faults)
+
+    def _status(self, command: Heartbeat, now: float) -> bytes:
+        self.counters.acks += 1
+        uptime_ms = round((now - self._booted_at) * 1000) & 0xFFFFFFFF
+        return self._frame(
+            Status, command.seq, self.state, self.faults, self.millivolts,
+            self.watchdog_timeout_ms, uptime_ms, min(self.counters.bad_frames, 0xFFFF),
+            PROTOCOL_VERSION,
+        )  # fmt: skip
+
+    def _frame(self, kind: type[Ack | Nak | Status | FaultReport], *fields: object) -> bytes:
+        message = kind(self._tx_seq, *fields)  # type: ignore[arg-type]
+        self._tx_seq = (self._tx_seq + 1) & 0xFFFF
+        return encode(message)
+
+
+class BoardEmulator:
+    """A :class:`BoardFirmware` driving a :class:`RegulatorBank`, served on a pty by one thread.
+
+    ``start()`` opens the pty (raw, echo off, before its path is published), boots the
+    firmware and returns the slave path for a client; ``stop()`` joins the thread and closes
+    every descriptor (also the context manager's exit). :meth:`unplug` closes the pty under
+    a connected client, as pulling the USB cable does.
+
+    Args:
+        calibration: the regulators' characteristic (volts -> bar).
+        regulator_lag_s: first-order time constant of each regulator [s].
+        clock: monotonic time [s]; the watchdog and the lag both run on it.
+    """
+
+    def __init__(
+        self,
+        calibration: RegulatorCalibration | None = None,
+        *,
+        regulator_lag_s: float = 0.05,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._clock = clock
+        self.regulators = RegulatorBank(
+            calibration or RegulatorCalibration.nominal(), regulator_lag_s, t0=clock()
+        )
+        self.firmware = BoardFirmware(clock=clock, on_outputs=self.regulators.set_volts)
+        #: Set (from the server thread) each time the watchdog vents the board.
+        self.watchdog_tripped = threading.Event()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._slave_name = ""
+        self._lock = threading.Lock()  # the firmware is touched by the server and by callers
+        self._wake_r, self._wake_w = -1, -1
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._responding = True
+        self._unplug_requested = threading.Event()
+        self._unplugged = threading.Event()
+
+    @property
+    def port(self) -> str:
+        """The pty slave path a client opens (empty before :meth:`start`)."""
+        return self._slave_name
+
+    def pressures_bar(self, t: float | None = None) -> Vector:
+        """Chamber pressures [bar] now (or at clock time ``t``), shape (3,)."""
+        return self.regulators.pressures_bar(self._clock() if t is None else t)
+
+    def start(self) -> str:
+        """Open the pty, boot the board and start serving; returns :attr:`port`."""
+        if self._thread is not None:
+            raise RuntimeError("the board emulator is already running")
+        self._wake_r, self._wake_w = os.pipe()
+        self._stop.clear()
+        self._open_pty()
+        with self._lock:
+            boot_report = self.firmware.boot()
+        self._send(boot_report)
+        self._thread = threading.Thread(target=self._serve, name="labd-board-emulator", daemon=True)
+        self._thread.start()
+        return self.port
+
+    def stop(self) -> None:
+        """Stop serving, join the thread, close every descriptor; idempotent."""
+        thread, self._thread = self._thread, None
+        if thread is None:
+            return
+        self._stop.set()
+        self._wake()
+        thread.join()
+        self._close_pty()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def unplug(self) -> None:
+        """Close the pty: a connected client sees its port hang up."""
+        if self._thread is None:
+            self._close_pty()
+            return
+        # Only the server thread reads the master, so only it may close it.
+        self._unplugged.clear()
+        self._unplug_requested.set()
+        self._wake()
+        if not self._unplugged.wait(5.0):
+            raise RuntimeError("the board emulator's server thread did not respond")
+
+    def trip_internal(self) -> None:
+        """Make the firmware report an INTERNAL fault (and vent), as a failing DAC would."""
+        with self._lock:
+            report = self.firmware.trip_internal()
+        self._send(report)
+
+    def set_responding(self, responding: bool) -> None:
+        """With False the firmware's main loop hangs: host bytes are dropped unanswered.
+
+        The watchdog keeps running (it is a timer interrupt), so a pressurised board still
+        vents on time.
+        """
+        self._responding = responding
+
+    def inject(self, data: bytes) -> None:
+        """Send raw bytes to the host: line noise, a corrupted frame."""
+        with self._lock:
+            self._send(data)
+
+    def __enter__(self) -> BoardEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave, self._slave_name = master, slave, os.ttyname(slave)
+
+    def _close_pty(self) -> None:
+        master, slave = self._master, self._slave
+        self._master = self._slave = None
+        # Our slave fd kept master reads from failing (EIO) whenever the client closed its
+        # end; closing both hangs the client up.
+        for fd in (master, slave):
+            if fd is not None:
+                os.close(fd)
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            if self._unplug_requested.is_set():
+                with self._lock:
+                    self._close_pty()
+                self._unplug_requested.clear()
+                self._unplugged.set()
+            with self._lock:
+                master, deadline = self._master, self.firmware.watchdog_deadline
+            # The select timeout is the firmware's timer: wake exactly at the deadline.
+            timeout = 1.0 if deadline is None else min(1.0, max(0.0, deadline - self._clock()))
+            watched = [self._wake_r] if master is None else [self._wake_r, master]
+            readable, _, _ = select.select(watched, [], [], timeout)
+            if self._wake_r in readable:
+                os.read(self._wake_r, 64)
+            data = b""
+            if master is not None and master in readable:
+                try:
+                    data = os.read(master, 4096)
+                except OSError as exc:
+                    if exc.errno not in (errno.EAGAIN, errno.EIO):
+                        raise
+            with self._lock:
+                trips_before = self.firmware.counters.watchdog_trips
+                answer = bool(data) and self._responding
+                reply = self.firmware.receive(data) if answer else self.firmware.poll()
+                tripped = self.firmware.counters.watchdog_trips > trips_before
+            if reply:
+                self._send(reply)
+            if tripped:
+                self.watchdog_tripped.set()
+
+    def _send(self, data: bytes) -> None:
+        # A host that is not reading fills the pty: the board drops what does not fit, as a
+        # USB CDC device does when the host stops polling; it never blocks its watchdog.
+        master = self._master
+        if master is None or not data:
+            return
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(master, data)

@@ -1,0 +1,228 @@
+"""The serial seam: one function opens a port by pyserial URL, one class reads it without blocking.
+
+URLs are pyserial's (``url_handlers.rst``): a device path (``/dev/ttyUSB0``, a pty such as
+``/dev/pts/7`` or a symlink to one), ``socket://host:port``, ``loop://``. A reader thread owns the
+blocking ``read()`` and hands bytes to the event loop; writes, opening and closing run in worker
+threads, so no coroutine here ever blocks the loop. This module is the only one that translates
+pyserial's and the OS's errors: they leave it as :class:`TransportError` with the cause chained.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import serial
+
+from labd.core import LabdError
+
+_READ_POLL_S = 0.05  # how quickly the reader thread notices close()
+
+
+class TransportError(LabdError, OSError):
+    """The port could not be opened, or failed or vanished while in use."""
+
+
+class TransportTimeout(TransportError, TimeoutError):
+    """The bytes asked for did not arrive in time."""
+
+
+class SerialTransport:
+    """An open serial port, read and written from asyncio.
+
+    Create it with :func:`open_transport`. One coroutine at a time may read; received bytes
+    are buffered until asked for, so a reply is never lost between a write and its read.
+    """
+
+    def __init__(self, url: str, settings: dict[str, Any]) -> None:
+        self.url = url
+        self._settings = settings
+        self._port: Any = None
+        self._reader: threading.Thread | None = None
+        self._stop_reading = threading.Event()
+        self._buffer = bytearray()
+        self._arrived = asyncio.Event()
+        self._failure: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    @property
+    def is_open(self) -> bool:
+        """True between a successful open and :meth:`close` or a failure of the port."""
+        return self._port is not None and self._failure is None
+
+    async def open(self) -> None:
+        """Open (or reopen) the port with the settings given to :func:`open_transport`."""
+        await self.close()
+        try:
+            port = await asyncio.to_thread(serial.serial_for_url, self.url, **self._settings)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise TransportError(f"cannot open {self.url}: {exc}") from exc
+        self._loop = asyncio.get_running_loop()
+        self._port = port
+        self._buffer.clear()
+        self._failure = None
+        self._stop_reading = threading.Event()
+        self._reader = threading.Thread(
+            target=self._read_forever,
+            args=(port, self._stop_reading, self._loop),
+            name=f"labd-serial-reader {self.url}",
+            daemon=True,
+        )
+        self._reader.start()
+
+    async def close(self) -> None:
+        """Stop the reader thread and close the port; idempotent, never raises."""
+        port, reader = self._port, self._reader
+        self._port, self._reader = None, None
+        if port is None:
+            return
+        self._stop_reading.set()
+        with contextlib.suppress(Exception):
+            port.cancel_read()
+        if reader is not None:
+            await asyncio.to_thread(reader.join)
+        with contextlib.suppress(Exception):
+            await asyncio.to_thread(port.close)
+        self._arrived.set()  # wake a pending read so it sees the port closed
+
+    async def write(self, data: bytes) -> None:
+        """Write all of ``data``."""
+        port = self._checked_port()
+        try:
+            await asyncio.to_thread(port.write, data)
+        except (serial.SerialException, OSError) as exc:
+            raise self._fail(exc) from exc
+
+    async def read_exactly(self, size: int, *, timeout_s: float) -> bytes:
+        """Return the next ``size`` bytes; :class:`TransportTimeout` if they are late."""
+        await self._wait_for(lambda: size if len(self._buffer) >= size else None, timeout_s, size)
+        return self._take(size)
+
+    async def read_until(self, terminator: bytes, *, timeout_s: float) -> bytes:
+        """Return the bytes up to and including the next ``terminator``."""
+
+        def found() -> int | None:
+            end = self._buffer.find(terminator)
+            return None if end < 0 else end + len(terminator)
+
+        return self._take(await self._wait_for(found, timeout_s, terminator))
+
+    def discard_input(self) -> bytes:
+        """Drop and return whatever has been received but not read (resynchronises a stream)."""
+        return self._take(len(self._buffer))
+
+    async def set_baudrate(self, baudrate: int) -> None:
+        """Change the port's speed (a no-op on a pty, meaningful on a real UART)."""
+        port = self._checked_port()
+        try:
+            await asyncio.to_thread(setattr, port, "baudrate", baudrate)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise self._fail(exc) from exc
+        self._settings["baudrate"] = baudrate
+
+    async def send_break(self, duration_s: float = 0.25) -> None:
+        """Hold the line in the break condition (resets an NDI device; invisible on a pty)."""
+        port = self._checked_port()
+        try:
+            await asyncio.to_thread(port.send_break, duration_s)
+        except (serial.SerialException, OSError) as exc:
+            raise self._fail(exc) from exc
+
+    async def __aenter__(self) -> SerialTransport:
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    # -- internals ---------------------------------------------------------------------------
+
+    async def _wait_for(
+        self, ready: Callable[[], int | None], timeout_s: float, wanted: object
+    ) -> int:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while (end := ready()) is None:
+                    self._checked_port()
+                    self._arrived.clear()
+                    await self._arrived.wait()
+        except TimeoutError:
+            raise TransportTimeout(
+                f"{self.url}: waited {timeout_s:g} s for {wanted!r}, "
+                f"got {bytes(self._buffer)[:40]!r}"
+            ) from None
+        return int(end)
+
+    def _take(self, size: int) -> bytes:
+        data = bytes(self._buffer[:size])
+        del self._buffer[:size]
+        return data
+
+    def _checked_port(self) -> Any:
+        if self._failure is not None:
+            raise TransportError(f"{self.url} failed: {self._failure}") from self._failure
+        if self._port is None:
+            raise TransportError(f"{self.url} is closed")
+        return self._port
+
+    def _fail(self, exc: BaseException) -> TransportError:
+        self._failure = self._failure or exc
+        return TransportError(f"{self.url} failed: {exc}")
+
+    def _read_forever(
+        self, port: Any, stop: threading.Event, loop: asyncio.AbstractEventLoop
+    ) -> None:
+        while not stop.is_set():
+            try:
+                data = port.read(max(1, port.in_waiting))
+            except Exception as exc:  # pyserial raises several types here; all end the port
+                if not stop.is_set():
+                    self._post(loop, self._on_failure, exc)
+                return
+            if data:
+                self._post(loop, self._on_data, data)
+
+    @staticmethod
+    def _post(
+        loop: asyncio.AbstractEventLoop, callback: Callable[[Any], None], arg: object
+    ) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop has closed: nobody is listening
+            loop.call_soon_threadsafe(callback, arg)
+
+    def _on_data(self, data: bytes) -> None:
+        self._buffer += data
+        self._arrived.set()
+
+    def _on_failure(self, exc: BaseException) -> None:
+        self._failure = self._failure or exc
+        self._arrived.set()
+
+
+async def open_transport(
+    url: str,
+    *,
+    baudrate: int = 9600,
+    bytesize: int = 8,
+    parity: str = "N",
+    stopbits: float = 1,
+    rtscts: bool = False,
+) -> SerialTransport:
+    """Open ``url`` (device path, pty, ``socket://``, ``loop://``) at the given line settings.
+
+    Raises :class:`TransportError` if the port cannot be opened. Close it with
+    ``await transport.close()`` or ``async with``.
+    """
+    settings: dict[str, Any] = {
+        "baudrate": baudrate,
+        "bytesize": bytesize,
+        "parity": parity,
+        "stopbits": stopbits,
+        "rtscts": rtscts,
+        "timeout": _READ_POLL_S,
+        "write_timeout": 2.0,
+    }
+    transport = SerialTransport(url, settings)
+    await transport.open()
+    return transport

@@ -1,0 +1,83 @@
+"""``labd probe-tracker`` against the emulator over a pty (called through its own ``register``)."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from labd.cli import _probe_tracker
+from labd.emulators import AuroraEmulator, sensor_pose_from_bending
+
+POSE = sensor_pose_from_bending(math.radians(35.0), math.radians(-70.0), (5.0, 5.0, -200.0))
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="labd")
+    _probe_tracker.register(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args(["probe-tracker", *argv])
+
+
+def _run(argv: list[str]) -> tuple[int, list[dict[str, object]], str]:
+    args = _parse(argv)
+    out, err = io.StringIO(), io.StringIO()
+    code = args.handler(args, out, err)
+    return code, [json.loads(line) for line in out.getvalue().splitlines()], err.getvalue()
+
+
+@pytest.mark.parametrize("reply_format", ["bx", "tx"])
+def test_prints_one_json_line_per_frame(reply_format: str) -> None:
+    with AuroraEmulator(lambda: POSE) as emulator:
+        code, lines, err = _run([emulator.port, "--frames", "4", "--format", reply_format])
+    assert code == 0, err
+    assert len(lines) == 4
+    frames = [line["frame"] for line in lines]
+    assert frames == sorted(set(frames))  # new frames only
+    for line in lines:
+        assert line["handle"] == 0x0A and line["status"] == "valid"
+        assert len(line["quat_wxyz"]) == 4 and len(line["pos_mm"]) == 3  # type: ignore[arg-type]
+        assert math.degrees(line["theta_rad"]) == pytest.approx(35.0, abs=1.0)  # type: ignore[arg-type]
+        assert math.degrees(line["phi_rad"]) == pytest.approx(-70.0, abs=2.0)  # type: ignore[arg-type]
+
+
+def test_missing_sensor_prints_nulls() -> None:
+    with AuroraEmulator(lambda: None) as emulator:
+        code, lines, _ = _run([emulator.port, "--frames", "1"])
+    assert code == 0
+    (line,) = lines
+    assert line["status"] == "missing"
+    assert line["quat_wxyz"] is None and line["theta_rad"] is None and line["phi_rad"] is None
+    assert isinstance(line["frame"], int)
+
+
+def test_register_takes_the_first_frame_as_straight() -> None:
+    with AuroraEmulator(lambda: POSE) as emulator:
+        code, lines, _ = _run([emulator.port, "--frames", "3", "--register"])
+    assert code == 0
+    # The pose does not move, so relative to itself it stays within the noise of straight.
+    assert all(math.degrees(line["theta_rad"]) < 1.5 for line in lines)  # type: ignore[arg-type]
+
+
+def test_a_missing_port_is_an_error_in_words(tmp_path: Path) -> None:
+    code, lines, err = _run([str(tmp_path / "ttyUSB7"), "--frames", "1"])
+    assert code == 1 and not lines
+    assert "cannot open" in err and "Traceback" not in err
+
+
+def test_a_port_with_no_tracker_behind_it_times_out_in_words() -> None:
+    with AuroraEmulator(lambda: POSE) as emulator:
+        emulator.device.responsive = False
+        code, _, err = _run([emulator.port, "--frames", "1", "--timeout", "0.5"])
+    assert code == 1
+    assert "waited" in err and "Traceback" not in err
+
+
+def test_frames_must_not_be_negative(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as caught:
+        _parse(["/dev/null", "--frames", "-1"])
+    assert caught.value.code == 2
+    assert "must be 0 or more" in capsys.readouterr().err
