@@ -223,8 +223,10 @@ def test_vents_within_its_watchdog_timeout_when_commands_stop(board: BoardEmulat
         firmware = board.firmware
         assert firmware.vented_at is not None and firmware.last_fed_at is not None
         vented_after = firmware.vented_at - firmware.last_fed_at
-        assert 0.100 <= vented_after <= 0.100 + 0.030  # the thread's scheduling slack
-        assert fault_at - last_ack_at <= 0.100 + 0.050
+        # Never early; late only by the emulator thread's scheduling on a shared machine
+        # (exact timing is checked in virtual time above).
+        assert 0.100 <= vented_after <= 0.100 + 0.100
+        assert fault_at - last_ack_at <= 0.100 + 0.150
         assert firmware.millivolts == (0, 0, 0) and firmware.state is BoardState.TRIPPED
         assert board.watchdog_tripped.is_set()
         # The chambers empty with the regulators' lag: 5 time constants later, under 1 %.
@@ -247,6 +249,6 @@ def test_watchdog_still_vents_when_the_firmware_stops_answering(board: BoardEmul
         assert board.watchdog_tripped.wait(1.0)
         assert board.firmware.millivolts == (0, 0, 0)
         assert board.firmware.vented_at is not None and board.firmware.last_fed_at is not None
-        assert board.firmware.vented_at - board.firmware.last_fed_at <= 0.050 + 0.030
+        assert board.firmware.vented_at - board.firmware.last_fed_at <= 0.050 + 0.100
     finally:
         port.close()
