@@ -1,7 +1,7 @@
 """Scenarios: closed-loop simulations of the paper's experiments, their files and reports."""
 
 from labd.scenarios._closed_loop import SolverName, Trajectory, simulate
-from labd.scenarios._files import PaperClaim, Scenario, load_scenario
+from labd.scenarios._files import ControllerSection, PaperClaim, Scenario, load_scenario
 from labd.scenarios._metrics import curvature_deviation, overshoot_pct, settling_time_s, summarise
 from labd.scenarios._reproduce import (
     ReproductionRow,
@@ -12,6 +12,7 @@ from labd.scenarios._reproduce import (
 from labd.scenarios._run import ScenarioResult, run_scenario, write_outputs
 
 __all__ = [
+    "ControllerSection",
     "PaperClaim",
     "ReproductionRow",
     "Scenario",

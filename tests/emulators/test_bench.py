@@ -22,7 +22,7 @@ from labd.model import (
 from labd.plant import Plant
 from labd.profiles import REPOSITORY_PROFILES_DIR, load_profile
 
-K, N, C = 0.004, 3, 8.0e-4  # the prototype's k [N m/rad], joints, c [N m/bar]
+K, N, C = 0.004, 3, 1.2e-3  # the prototype's k [N m/rad], joints, c [N m/bar] (emulated.toml)
 
 
 class FakeClock:

@@ -24,13 +24,12 @@ def test_every_shipped_profile_loads(name: str) -> None:
     assert load_profile(name, [REPOSITORY_PROFILES_DIR]) == profile
 
 
-def test_sim_has_the_papers_simulation_parameters() -> None:
+def test_sim_simulates_the_papers_prototype_at_the_trackers_rate() -> None:
     profile = load_profile("sim", [REPOSITORY_PROFILES_DIR])
-    plant = profile.plant
-    assert profile.tier == "sim" and plant.joints == 3
-    assert (plant.stiffness_n_m_per_rad, plant.length_m, plant.mass_kg) == (5.0, 0.1, 1.5)
-    assert plant.damping_n_m_s_per_rad == 0.01
+    bench = load_profile("garriga2018", [REPOSITORY_PROFILES_DIR])
+    assert profile.tier == "sim" and profile.plant == bench.plant
     assert profile.loop.rate_hz == 40.0
+    assert profile.emulator is not None and profile.emulator.regulator_lag_s > 0
 
 
 def test_garriga2018_is_the_papers_prototype_in_si() -> None:
@@ -99,7 +98,7 @@ def test_malformed_profiles_fail_naming_file_and_key(
 
 
 def test_non_finite_numbers_are_refused(tmp_path: Path) -> None:
-    path = write(tmp_path, GOOD.replace("moment_per_bar_n_m = 8.0e-4", "moment_per_bar_n_m = nan"))
+    path = write(tmp_path, GOOD.replace("moment_per_bar_n_m = 1.2e-3", "moment_per_bar_n_m = nan"))
     with pytest.raises(ProfileError) as failure:
         load_profile(path)
     assert failure.value.key == "actuation.moment_per_bar_n_m"

@@ -1,0 +1,397 @@
+"""The FastAPI application: REST under /api, telemetry under /ws, the dashboard at /.
+
+``create_app(settings)`` builds everything; the lifespan owns the rig, the loop task, the
+recorder and the 3D view, so nothing opens a port on import.
+"""
+
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import math
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from labd import __version__
+from labd.daemon._controllers import ControllerRejected
+from labd.daemon._loop import Daemon, TelemetryQueue, TransitionRefused
+from labd.daemon._recorder import RecordingError, RunNotFound, RunRecorder
+from labd.daemon._settings import Settings
+from labd.model import Disturbance
+from labd.profiles import Profile, load_profile
+from labd.rig import SimRig, build_rig
+from labd.viz import VizServer
+
+log = logging.getLogger("labd.api")
+WEB_DIR = Path(__file__).resolve().parents[2] / "web"
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SetpointUpdate(_Strict):
+    """``PUT /api/setpoint``."""
+
+    theta_rad: Annotated[float, Field(ge=-math.pi, le=math.pi, allow_inf_nan=False)]
+    phi_rad: Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi,
+                                    allow_inf_nan=False)] | None = None
+    ramp_s: Annotated[float, Field(ge=0, le=600, allow_inf_nan=False)] = 0.0
+
+
+class ControllerUpdate(_Strict):
+    """``PUT /api/controller``: the law and its gains by the paper's names."""
+
+    kind: Literal["compact", "energy_shaping", "pid"]
+    gains: dict[str, Finite] = Field(default_factory=dict)
+
+
+class DisturbanceUpdate(_Strict):
+    """``PUT /api/sim/disturbance``: onset relative to now [s]."""
+
+    kind: Literal["none", "tip_moment", "tip_force", "gravity"]
+    value: Finite = 0.0
+    onset_s: Annotated[float, Field(ge=0, le=3600, allow_inf_nan=False)] = 0.0
+    mounting: Literal["up", "down"] = "up"
+
+
+class RunStart(_Strict):
+    """``POST /api/runs``."""
+
+    note: Annotated[str, Field(max_length=2000)] = ""
+    metadata: dict[str, Any] = Field(default_factory=dict)
+
+
+def _client(request: Request | WebSocket) -> str:
+    named = request.headers.get("x-labd-client", "")[:64]
+    peer = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
+    return f"{named} ({peer})" if named else peer
+
+
+def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
+    """The daemon's application for ``settings`` (``profile`` overrides ``settings.profile``)."""
+    profile = profile if profile is not None else load_profile(settings.profile)
+    bearer = HTTPBearer(auto_error=False)
+
+    def require_token(
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+    ) -> None:
+        supplied = credentials.credentials if credentials is not None else ""
+        if not hmac.compare_digest(supplied.encode(), settings.token.encode()):
+            raise HTTPException(status_code=401, detail="missing or wrong bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    TokenDep = Annotated[None, Depends(require_token)]
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        loop = asyncio.get_running_loop()
+        rig = build_rig(profile, start_s=loop.time())
+        await rig.start()
+        daemon = Daemon(profile, rig, clock=loop.time)
+        app.state.daemon = daemon
+        app.state.viz_url = None
+        extras = _start_extras(app, daemon, settings, profile)
+        task = asyncio.create_task(daemon.run(), name="labd-loop")
+        try:
+            yield
+        finally:
+            daemon.stop()
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            for stop in reversed(extras):
+                with contextlib.suppress(Exception):
+                    stop()
+            await rig.stop()
+
+    app = FastAPI(title="labd", version=__version__, lifespan=lifespan,
+                  description="Lab-control daemon for pneumatic soft continuum manipulators. "
+                  "Writes need `Authorization: Bearer <token>`; e-stop does not.")
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {"field": ".".join(str(p) for p in e["loc"] if p != "body"), "message": e["msg"],
+             "type": e["type"]} for e in exc.errors()
+        ]
+        summary = "; ".join(f"{e['field'] or 'body'}: {e['message']}" for e in errors)
+        return JSONResponse(status_code=422, content={"detail": summary, "errors": errors})
+
+    def daemon_of(request: Request) -> Daemon:
+        daemon: Daemon = request.app.state.daemon
+        return daemon
+
+    DaemonDep = Annotated[Daemon, Depends(daemon_of)]
+
+    def refuse(exc: Exception, status: int, field: str | None = None) -> HTTPException:
+        detail: dict[str, Any] | str = str(exc)
+        if field is not None:
+            detail = {"field": field, "message": str(exc)}
+        return HTTPException(status_code=status, detail=detail)
+
+    @app.get("/api/status", tags=["status"])
+    async def status(request: Request, daemon: DaemonDep) -> dict[str, Any]:
+        """The whole state of the daemon, as the dashboard shows it."""
+        return _status(daemon, profile, request.app)
+
+    @app.put("/api/setpoint", tags=["control"])
+    async def put_setpoint(body: SetpointUpdate, request: Request, daemon: DaemonDep,
+                           _: TokenDep) -> dict[str, Any]:
+        """Set theta_d (and optionally the bending plane and a ramp)."""
+        sp = daemon.set_setpoint(body.theta_rad, body.phi_rad, body.ramp_s, _client(request))
+        return {"setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad,
+                             "ramp_s": sp.ramp_s}}
+
+    @app.put("/api/controller", tags=["control"])
+    async def put_controller(body: ControllerUpdate, request: Request, daemon: DaemonDep,
+                             _: TokenDep) -> dict[str, Any]:
+        """Switch the law or its gains; the reply lists stability warnings."""
+        try:
+            warnings = daemon.set_controller(body.kind, dict(body.gains), _client(request))
+        except ControllerRejected as exc:
+            raise refuse(exc, 422, exc.field) from exc
+        return {"controller": _controller(daemon), "warnings": warnings}
+
+    def transition(name: str) -> Any:
+        async def handler(request: Request, daemon: DaemonDep, _: TokenDep) -> dict[str, Any]:
+            try:
+                state = getattr(daemon, name)(_client(request))
+            except TransitionRefused as exc:
+                raise refuse(exc, 409) from exc
+            return {"state": state.value}
+        handler.__name__ = name
+        return handler
+
+    for path, name, summary in (("/api/arm", "arm", "IDLE -> ARMED (then RUNNING)"),
+                                ("/api/disarm", "disarm", "back to IDLE, vented"),
+                                ("/api/estop/reset", "reset_estop", "ESTOP -> IDLE")):
+        app.post(path, tags=["safety"], summary=summary)(transition(name))
+
+    @app.post("/api/estop", tags=["safety"], summary="E-stop: vent now, latch (no token)")
+    async def estop(request: Request, daemon: DaemonDep) -> dict[str, Any]:
+        """Ungated: any client, any state."""
+        return {"state": daemon.estop(_client(request)).value}
+
+    @app.put("/api/sim/disturbance", tags=["simulation"])
+    async def put_disturbance(body: DisturbanceUpdate, request: Request, daemon: DaemonDep,
+                              _: TokenDep) -> dict[str, Any]:
+        """Attach or remove a disturbance on the simulated plant (a tip mass, say)."""
+        rig = daemon.rig
+        if not isinstance(rig, SimRig):
+            raise HTTPException(409, detail="disturbances can be set on simulated profiles only")
+        if body.kind == "gravity" and body.value < 0:
+            raise HTTPException(422, detail={"field": "value", "message":
+                                "gravity value is a magnitude; use mounting for the sign"})
+        onset = rig.plant_time_s(daemon.clock()) + body.onset_s
+        disturbance = Disturbance(body.kind, body.value, onset, body.mounting)
+        rig.set_disturbance(disturbance)
+        detail = {"kind": body.kind, "value": body.value, "onset_s": body.onset_s,
+                  "mounting": body.mounting}
+        daemon._event("disturbance", detail, _client(request))
+        return {"disturbance": detail}
+
+    @app.websocket("/ws/telemetry")
+    async def telemetry(websocket: WebSocket, every: int = 1) -> None:
+        """One JSON message per tick (or every N-th); a slow client loses the oldest."""
+        daemon: Daemon = websocket.app.state.daemon
+        await websocket.accept()
+        client = TelemetryQueue(every=max(1, min(every, 400)))
+        daemon.telemetry.append(client)
+
+        async def drain_incoming() -> None:
+            # Messages from clients mean nothing; read and drop them (malformed or not).
+            while True:
+                await websocket.receive()
+
+        reader = asyncio.create_task(drain_incoming())
+        try:
+            while True:
+                getter = asyncio.create_task(client.queue.get())
+                done, _ = await asyncio.wait({getter, reader},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if reader in done:
+                    getter.cancel()
+                    break
+                await websocket.send_json(getter.result())
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            reader.cancel()
+            daemon.telemetry.remove(client)
+
+    _add_run_routes(app, settings, TokenDep)
+
+    if WEB_DIR.is_dir():
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+    return app
+
+
+def _controller(daemon: Daemon) -> dict[str, Any]:
+    return {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
+            "warnings": daemon.warnings}
+
+
+def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
+    s = daemon.last
+    sp = daemon.setpoint
+    recorder = getattr(app.state, "recorder", None)
+    current = getattr(recorder, "current", None) if recorder is not None else None
+    rig = daemon.rig
+    disturbance: dict[str, Any] = {"kind": "none", "value": 0.0}
+    if isinstance(rig, SimRig):
+        d = rig.plant.disturbance
+        disturbance = {"kind": d.kind, "value": d.value, "mounting": d.mounting}
+    status: dict[str, Any] = _finite({
+        "state": daemon.state.value,
+        "simulated": rig.simulated,
+        "profile": profile.name,
+        "tier": profile.tier,
+        "controller": _controller(daemon),
+        "setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad, "ramp_s": sp.ramp_s},
+        "measurement": {"theta_rad": s.theta if s else None,
+                        "theta_dot": s.theta_dot if s else None,
+                        "phi_rad": s.phi if s else None},
+        "command": {"u": s.u if s else 0.0,
+                    "pressures_bar": list(s.pressures_bar) if s else [0.0] * 3,
+                    "voltages_v": list(s.voltages_v) if s else [0.0] * 3},
+        "estimate": s.estimate if s else None,
+        "timing": {"period_error_ms": daemon.period_error.summary(),
+                   "compute_ms": daemon.compute.summary(),
+                   "latency_ms": daemon.latency.summary(),
+                   "overruns": daemon.overruns, "ticks": daemon.ticks},
+        "faults": [{"t": f.t, "reason": f.reason} for f in daemon.faults[-20:]],
+        "fault": daemon.fault,
+        "disturbance": disturbance,
+        "recording": _run_json(current) if current is not None else None,
+        "viz_url": app.state.viz_url,
+        "version": __version__,
+    })
+    return status
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _run_json(run: Any) -> Any:
+    to_json = getattr(run, "to_json", None)
+    return to_json() if callable(to_json) else run
+
+
+def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings,
+                  profile: Profile) -> list[Any]:
+    """Recorder and 3D view; returns their stop functions."""
+    stops: list[Any] = []
+    recorder = RunRecorder(settings.data_dir, clock=lambda: daemon.clock() - daemon.started_s)
+    app.state.recorder = recorder
+    daemon.subscribers.append(_RecorderTap(recorder))
+    previous = daemon.on_event
+
+    def on_event(kind: str, detail: dict[str, Any], client: str | None) -> None:
+        if previous is not None:
+            previous(kind, detail, client)
+        if recorder.current is not None:
+            recorder.event(kind, detail, client)
+
+    daemon.on_event = on_event
+    stops.append(lambda: recorder.current is not None and recorder.stop("daemon shutdown"))
+    if settings.viz:
+        viz = VizServer(daemon.chain, host=settings.viz_host, port=settings.viz_port)
+        app.state.viz_url = viz.url
+        daemon.subscribers.append(viz)
+        stops.append(viz.stop)
+    return stops
+
+
+class _RecorderTap:
+    """Feeds snapshots to the recorder while a run is open."""
+
+    def __init__(self, recorder: Any) -> None:
+        self.recorder = recorder
+
+    def publish(self, snapshot: Any) -> None:
+        if self.recorder.current is not None:
+            self.recorder.record(snapshot)
+
+
+def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
+    def recorder_of(request: Request) -> Any:
+        recorder = getattr(request.app.state, "recorder", None)
+        if recorder is None:
+            raise HTTPException(503, detail="run recording is not available")
+        return recorder
+
+    @app.post("/api/runs", tags=["runs"], status_code=201)
+    async def start_run(body: RunStart, request: Request, _: token_dep) -> Any:
+        """Start recording (one run at a time)."""
+        recorder = recorder_of(request)
+        daemon: Daemon = request.app.state.daemon
+        metadata = {
+            "profile": daemon.profile.name, "tier": daemon.profile.tier,
+            "simulated": daemon.rig.simulated, "labd_version": __version__,
+            "controller": {"kind": daemon.controller.kind, "gains": daemon.controller.gains()},
+            "setpoint": {"theta_rad": daemon.setpoint.theta_rad,
+                         "phi_rad": daemon.setpoint.phi_rad},
+            "client": _client(request),
+        }
+        try:
+            run = await asyncio.to_thread(recorder.start, metadata, note=body.note,
+                                          user_metadata=body.metadata)
+        except RecordingError as exc:
+            raise HTTPException(409, detail=str(exc)) from exc
+        except ValueError as exc:
+            raise HTTPException(422, detail={"field": "metadata", "message": str(exc)}) from exc
+        return _run_json(run)
+
+    @app.post("/api/runs/current/stop", tags=["runs"])
+    async def stop_run(request: Request, _: token_dep) -> Any:
+        """Stop the recording in progress."""
+        recorder = recorder_of(request)
+        if recorder.current is None:
+            raise HTTPException(409, detail="no run is recording")
+        return _run_json(await asyncio.to_thread(recorder.stop, "stopped"))
+
+    @app.get("/api/runs", tags=["runs"])
+    async def list_runs(request: Request) -> Any:
+        """Every recorded run, newest first."""
+        return [_run_json(r) for r in recorder_of(request).list_runs()]
+
+    @app.get("/api/runs/{run_id}", tags=["runs"])
+    async def get_run(run_id: str, request: Request) -> Any:
+        """One run and its files."""
+        try:
+            return _run_json(recorder_of(request).get_run(run_id))
+        except (RunNotFound, ValueError) as exc:
+            raise HTTPException(404, detail=f"no run {run_id!r}") from exc
+
+    @app.get("/api/runs/{run_id}/files/{name:path}", tags=["runs"])
+    async def get_run_file(run_id: str, name: str, request: Request) -> FileResponse:
+        """A file of a run (CSV, JSON, JSONL, PNG)."""
+        recorder = recorder_of(request)
+        try:
+            folder = Path(recorder.run_dir(run_id)).resolve()
+        except (RunNotFound, ValueError) as exc:
+            raise HTTPException(404, detail=f"no run {run_id!r}") from exc
+        path = (folder / name).resolve()
+        if folder not in path.parents or not path.is_file():
+            raise HTTPException(404, detail=f"run {run_id!r} has no file {name!r}")
+        return FileResponse(path)

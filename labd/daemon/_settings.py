@@ -1,0 +1,63 @@
+"""Process settings: from ``labd serve`` flags and ``LABD_*`` environment variables."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from labd.core import ConfigError
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What one daemon process runs with.
+
+    ``token`` guards every write but the e-stop; ``token_generated`` says it was made up at
+    start (and must be shown to the user once). ``viz_port`` 0 picks a free port.
+    """
+
+    profile: str = "sim"
+    host: str = "127.0.0.1"
+    port: int = 8000
+    token: str = ""
+    token_generated: bool = False
+    data_dir: Path = Path("data")
+    viz_host: str = "127.0.0.1"
+    viz_port: int = 0
+    viz: bool = True
+
+    @classmethod
+    def from_environment(
+        cls, *, profile: str = "sim", host: str = "127.0.0.1", port: int = 8000,
+        viz: bool = True, viz_port: int | None = None,
+    ) -> Settings:
+        """Read ``LABD_TOKEN``, ``LABD_DATA_DIR`` and ``LABD_VIZ_PORT``; validate the bind."""
+        token = os.environ.get("LABD_TOKEN", "")
+        if not is_loopback(host) and not token:
+            raise ConfigError("labd serve", "--host",
+                              f"binding {host} (not loopback) needs a token: set LABD_TOKEN")
+        generated = not token
+        if generated:
+            token = secrets.token_urlsafe(24)
+        data_dir = Path(os.environ.get("LABD_DATA_DIR", "") or Path.cwd() / "data")
+        if viz_port is None:
+            raw = os.environ.get("LABD_VIZ_PORT", "0")
+            try:
+                viz_port = int(raw)
+            except ValueError as exc:
+                raise ConfigError("environment", "LABD_VIZ_PORT", f"not a port: {raw!r}") from exc
+        return cls(profile=profile, host=host, port=port, token=token, token_generated=generated,
+                   data_dir=data_dir, viz=viz, viz_port=viz_port)

@@ -1,0 +1,70 @@
+"""What the loop publishes once per tick: to the WebSocket, the recorder and the 3D view."""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+
+class State(enum.StrEnum):
+    """The safety state machine (ARCHITECTURE.md). Chambers are vented everywhere but RUNNING."""
+
+    IDLE = "IDLE"
+    ARMED = "ARMED"
+    RUNNING = "RUNNING"
+    ESTOP = "ESTOP"
+    FAULT = "FAULT"
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One control tick, as it happened.
+
+    Angles in rad, rates in rad/s, ``u`` in N m, pressures in bar, voltages in V, times in s
+    since the daemon started (``t``) and milliseconds for the timing figures. ``q`` is the
+    simulated plant's joint angles (``None`` on a real or emulated bench, where only the tip
+    is measured); ``estimate`` is the active law's disturbance estimate (``None`` if it has
+    none); ``estimate_kind`` says which (``"d0"``, ``"mean"`` = G+ d, ``"integral"``).
+    """
+
+    t: float
+    tick: int
+    state: State
+    theta: float
+    theta_d: float
+    theta_dot: float
+    phi: float
+    phi_d: float
+    u: float
+    u_terms: dict[str, float] = field(default_factory=dict)
+    pressures_bar: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    voltages_v: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    estimate: float | None = None
+    estimate_kind: str | None = None
+    controller: str = ""
+    q: tuple[float, ...] | None = None
+    disturbance: str = "none"
+    period_error_ms: float = 0.0
+    compute_ms: float = 0.0
+    latency_ms: float = 0.0
+    fault: str | None = None
+    simulated: bool = True
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict; non-finite numbers become ``None`` (JSON has no NaN)."""
+        message: dict[str, Any] = _finite(asdict(self))
+        return message
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return value.value
+    return value

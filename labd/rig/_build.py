@@ -1,0 +1,40 @@
+"""Choose the rig a profile's tier names: no ``if simulated`` anywhere else."""
+
+from __future__ import annotations
+
+from labd.hardware import RegulatorCalibration
+from labd.model import Chain, Disturbance
+from labd.profiles import Profile
+from labd.rig._base import Rig
+from labd.rig._sim import SimRig
+
+
+def build_rig(profile: Profile, *, start_s: float = 0.0) -> Rig:
+    """The rig for ``profile`` (not started)."""
+    plant = profile.plant
+    chain = Chain.paper(
+        plant.joints, length=plant.length_m, mass=plant.mass_kg,
+        stiffness=plant.stiffness_n_m_per_rad, damping=plant.damping_n_m_s_per_rad,
+    )
+    regulators = (RegulatorCalibration.from_profile(profile.regulators)
+                  if profile.regulators is not None else None)
+    if profile.tier == "sim":
+        emulator = profile.emulator
+        disturbance = None
+        if emulator is not None and emulator.disturbance.kind != "none":
+            d = emulator.disturbance
+            disturbance = Disturbance(d.kind, d.value, d.onset_s, d.mounting)
+        return SimRig(
+            chain,
+            moment_per_bar_n_m=profile.actuation.moment_per_bar_n_m,
+            regulator_lag_s=emulator.regulator_lag_s if emulator else 0.05,
+            noise_deg_rms=emulator.tracker_noise_deg_rms if emulator else 0.0,
+            bending_plane_rad=emulator.bending_plane_rad if emulator else 0.0,
+            disturbance=disturbance,
+            seed=emulator.seed if emulator else None,
+            start_s=start_s,
+            regulators=regulators,
+        )
+    from labd.rig._hardware import HardwareRig
+
+    return HardwareRig(profile, chain, regulators)

@@ -1,0 +1,150 @@
+"""The emulated and the real bench: the Aurora and the mbed board through labd's drivers.
+
+An ``emulated`` profile without port URLs starts the emulated bench in-process (its own
+threads, fed by the simulated plant) and points the real drivers at its ptys; with URLs (a
+separate ``labd emulate``) or on the ``bench`` tier, the drivers open the named ports. The
+undeflected pose at start-up registers the base frame (the chambers are vented then).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+
+import numpy as np
+
+from labd.emulators import Bench
+from labd.hardware import (
+    AuroraDriver,
+    AuroraSettings,
+    DriverState,
+    RegulatorCalibration,
+    open_transport,
+)
+from labd.hardware.aurora import HandleStatus, PortStatus
+from labd.hardware.board import BoardDriver, BoardState
+from labd.model import BaseFrame, Chain, Vector, bending_angles, register_base_frame
+from labd.profiles import Profile
+from labd.rig._base import VENTED, Actuation, Rig, RigSample, as_triple
+
+log = logging.getLogger("labd.rig")
+
+
+class HardwareRig(Rig):
+    """Real drivers; the devices are real or emulated, the code is the same."""
+
+    simulated = False
+
+    def __init__(self, profile: Profile, chain: Chain,
+                 regulators: RegulatorCalibration | None) -> None:
+        if profile.board is None or profile.tracker is None or regulators is None:
+            raise ValueError(f"profile {profile.name!r} needs [board], [tracker], [regulators]")
+        self.profile = profile
+        self.chain = chain
+        self.regulators = regulators
+        self.simulated = profile.tier == "emulated"
+        self.bench: Bench | None = None
+        self.tracker: AuroraDriver | None = None
+        self.board: BoardDriver | None = None
+        self.base: BaseFrame | None = None
+        self._handle: int | None = None
+        self._arming: asyncio.Task[object] | None = None
+
+    async def start(self) -> None:
+        """Open both devices, start tracking and register the base frame."""
+        board_profile, tracker_profile = self.profile.board, self.profile.tracker
+        assert board_profile is not None and tracker_profile is not None
+        tracker_url, board_url = tracker_profile.url, board_profile.url
+        if self.profile.tier == "emulated" and (tracker_url is None or board_url is None):
+            self.bench = Bench.from_profile(self.profile)
+            ports = self.bench.start()
+            tracker_url, board_url = ports.tracker, ports.board
+        assert tracker_url is not None and board_url is not None
+        self.board = await BoardDriver.open_profile(board_profile, url=board_url)
+        transport = await open_transport(tracker_url)
+        self.tracker = AuroraDriver(transport, AuroraSettings(baudrate=tracker_profile.baud))
+        await self.tracker.start()
+        sample = await self.tracker.next_sample(5.0)
+        for handle in sample.handles:
+            if handle.status is HandleStatus.VALID and handle.quat_wxyz is not None:
+                self._handle = handle.handle
+                self.base = register_base_frame(handle.quat_wxyz,
+                                                origin_mm=handle.pos_mm or (0.0, 0.0, 0.0))
+                break
+        if self.base is None:
+            raise RuntimeError("the tracker reports no valid sensor: cannot register the base")
+        log.info("tracker %s, board %s, base frame registered", tracker_url, board_url)
+
+    async def stop(self) -> None:
+        """Vent, stop tracking, close the ports and any in-process emulator."""
+        if self._arming is not None:
+            self._arming.cancel()
+        if self.board is not None:
+            with contextlib.suppress(Exception):
+                await self.board.close(vent=True)
+        if self.tracker is not None:
+            with contextlib.suppress(Exception):
+                await self.tracker.stop()
+        if self.bench is not None:
+            self.bench.stop()
+
+    def request_arm(self) -> None:
+        """Clear the board's latched faults (it boots tripped) before the first command."""
+        if self.board is not None:
+            self._arming = asyncio.get_running_loop().create_task(self.board.clear_faults())
+
+    def arm_ready(self) -> bool:
+        """The clear-faults request was acknowledged."""
+        task = self._arming
+        return task is not None and task.done() and not task.cancelled() and (
+            task.exception() is None)
+
+    def read(self) -> RigSample | None:
+        """The tracker's newest frame as bending angles about the registered base."""
+        if self.tracker is None or self.base is None:
+            return None
+        sample = self.tracker.latest()
+        if sample is None:
+            return None
+        handle = sample.handle(self._handle) if self._handle is not None else None
+        if handle is None or handle.status is not HandleStatus.VALID or handle.quat_wxyz is None:
+            status = "no handle" if handle is None else handle.status.name.lower()
+            return RigSample(received_s=sample.received_s, theta=math.nan, phi=math.nan,
+                             valid=False, frame=sample.frame, problem=f"sensor {status}")
+        theta, phi = bending_angles(handle.quat_wxyz, self.base)
+        out_of_volume = handle.port_status is not None and bool(
+            handle.port_status & PortStatus.OUT_OF_VOLUME)
+        pos = handle.pos_mm
+        return RigSample(
+            received_s=sample.received_s, theta=theta, phi=phi, valid=not out_of_volume,
+            frame=sample.frame, problem="sensor out of volume" if out_of_volume else None,
+            tip_mm=None if pos is None else (float(pos[0]), float(pos[1]), float(pos[2])),
+        )
+
+    def actuate(self, pressures_bar: Vector) -> Actuation:
+        """Volts by the regulator calibration, sent without waiting for the ack."""
+        volts = self.regulators.volts(np.asarray(pressures_bar, dtype=np.float64))
+        if self.board is not None:
+            self.board.send_voltages(as_triple(volts))
+        return Actuation(as_triple(pressures_bar), as_triple(volts))
+
+    def vent(self) -> Actuation:
+        """Zero volts now (the board vents at 0 V)."""
+        if self.board is not None:
+            self.board.send_voltages((0.0, 0.0, 0.0))
+        return VENTED
+
+    def problem(self) -> str | None:
+        """Board silent or tripped, or tracker reconnecting."""
+        if self.board is not None:
+            if self.board.link.silent:
+                return "board: not acknowledging commands"
+            snapshot = self.board.snapshot
+            if (snapshot is not None and snapshot.state is BoardState.TRIPPED
+                    and self.arm_ready()):
+                return f"board: tripped ({snapshot.faults!r})"
+        if self.tracker is not None and self.tracker.state is not DriverState.STREAMING:
+            return f"tracker: {self.tracker.state.value}"
+        return None
