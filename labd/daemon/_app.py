@@ -246,6 +246,7 @@ def _controller(daemon: Daemon) -> dict[str, Any]:
 
 def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
     s = daemon.last
+    u, actuation = daemon.command
     sp = daemon.setpoint
     recorder = getattr(app.state, "recorder", None)
     current = getattr(recorder, "current", None) if recorder is not None else None
@@ -264,9 +265,8 @@ def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
         "measurement": {"theta_rad": s.theta if s else None,
                         "theta_dot": s.theta_dot if s else None,
                         "phi_rad": s.phi if s else None},
-        "command": {"u": s.u if s else 0.0,
-                    "pressures_bar": list(s.pressures_bar) if s else [0.0] * 3,
-                    "voltages_v": list(s.voltages_v) if s else [0.0] * 3},
+        "command": {"u": u, "pressures_bar": list(actuation.pressures_bar),
+                    "voltages_v": list(actuation.voltages_v)},
         "estimate": s.estimate if s else None,
         "timing": {"period_error_ms": daemon.period_error.summary(),
                    "compute_ms": daemon.compute.summary(),

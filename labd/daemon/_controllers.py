@@ -66,8 +66,8 @@ def stability_warnings(controller: Controller, chain: Chain, mass_kg: float) -> 
     if kind in ("compact", "energy_shaping"):
         arguments = {k: gains[k] for k in ("kv", "kp", "km", "alpha", "gamma")}
     n = int(gains.get("n", chain.n))
-    checks = check_stability(
-        kind, k=chain.stiffness, D0=chain.damping, n=n, mT=mass_kg,
-        **arguments,
-    )
+    # The paper evaluates (35) with D0 in N mm s/rad and mT in kg (its 1 < alpha < 21 for
+    # D0 = 0.03 and mT = 1.5 g holds only so); labd's profiles are SI.
+    D0 = chain.damping * 1e3 if kind == "compact" else chain.damping
+    checks = check_stability(kind, k=chain.stiffness, D0=D0, n=n, mT=mass_kg, **arguments)
     return [f"{c.condition}: {c.explanation}" for c in checks if not c.holds]

@@ -27,7 +27,7 @@ from labd.daemon._snapshot import Snapshot, State
 from labd.daemon._timing import RollingStats
 from labd.model import Chain, ChamberLimits, Disturbance, pressures_for_moment
 from labd.profiles import Profile
-from labd.rig import VENTED, Rig, RigSample
+from labd.rig import VENTED, Actuation, Rig, RigSample
 
 log = logging.getLogger("labd.daemon")
 
@@ -148,6 +148,11 @@ class Daemon:
         self._missing_ticks = 0
         self._last_tick_s: float | None = None
         self._stop = asyncio.Event()
+
+    @property
+    def command(self) -> tuple[float, Actuation]:
+        """``(u, actuation)`` as commanded now (a vent shows at once, before the next tick)."""
+        return self._u, self._command
 
     # ----- commands ---------------------------------------------------------------------
 

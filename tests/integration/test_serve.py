@@ -1,0 +1,75 @@
+"""`labd serve` as a user runs it: a subprocess, its HTTP API, its WebSocket, a kill -9."""
+
+import csv
+import json
+import math
+import time
+
+import pytest
+from served import Served
+from websockets.sync.client import connect
+
+
+def test_a_killed_daemon_leaves_a_readable_record_and_restarts_idle(tmp_path) -> None:
+    with Served(tmp_path) as daemon:
+        daemon.http.put("/api/setpoint", json={"theta_rad": math.pi / 6}).raise_for_status()
+        run = daemon.http.post("/api/runs", json={"note": "kill test"}).json()
+        daemon.http.post("/api/arm").raise_for_status()
+        daemon.wait(lambda s: s["state"] == "RUNNING" and s["timing"]["ticks"] > 120, 15,
+                    "running for 3 s")
+        ticks_before_kill = daemon.status()["timing"]["ticks"]
+        daemon.kill()
+    folder = tmp_path / "runs" / run["id"]
+    assert json.loads((folder / "metadata.json").read_text())["note"] == "kill test"
+    with (folder / "samples.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    # Every line complete: all columns present, numbers parse.
+    assert rows and all(None not in row.values() and row["tick"].isdigit() for row in rows)
+    assert all(math.isfinite(float(row["theta"])) for row in rows)
+    # At most the last second (40 ticks) lost.
+    assert int(rows[-1]["tick"]) >= ticks_before_kill - 40
+    assert not (folder / "exit.json").exists()
+    with Served(tmp_path) as again:
+        status = again.status()
+        assert status["state"] == "IDLE" and max(status["command"]["pressures_bar"]) == 0
+        listed = {r["id"]: r for r in again.http.get("/api/runs").json()}
+        assert listed[run["id"]]["status"] == "interrupted"
+
+
+def test_websocket_telemetry_decimates_and_a_slow_client_never_stalls_the_loop(tmp_path) -> None:
+    with Served(tmp_path) as daemon:
+        ws_url = daemon.url.replace("http", "ws") + "/ws/telemetry"
+        with connect(ws_url + "?every=4") as fast, connect(ws_url) as slow:
+            fast.send("not json at all")  # clients' messages are dropped without harm
+            fast.send(b"\x00\xff")
+            ticks = [json.loads(fast.recv(timeout=5))["tick"] for _ in range(10)]
+            assert all(b - a == 4 for a, b in zip(ticks, ticks[1:], strict=False))
+            first = daemon.status()["timing"]["ticks"]
+            started = time.monotonic()
+            # `slow` never reads: its queue overflows and drops; the loop goes on at 40 Hz.
+            time.sleep(3.0)  # the interval being measured, not a synchronisation
+            elapsed = time.monotonic() - started
+            ticked = daemon.status()["timing"]["ticks"] - first
+            assert ticked >= 0.8 * 40 * elapsed
+            message = json.loads(fast.recv(timeout=5))
+            for key in ("t", "tick", "state", "theta", "theta_d", "theta_dot", "u",
+                        "pressures_bar", "estimate", "period_error_ms"):
+                assert key in message
+            del slow
+
+
+@pytest.mark.timeout(120)
+def test_emulated_profile_runs_the_real_drivers_end_to_end(tmp_path) -> None:
+    with Served(tmp_path, profile="emulated") as daemon:
+        status = daemon.status()
+        assert status["tier"] == "emulated" and status["simulated"] is True
+        daemon.http.put("/api/setpoint", json={"theta_rad": math.pi / 6}).raise_for_status()
+        daemon.http.post("/api/arm").raise_for_status()
+        settled = daemon.wait(
+            lambda s: s["state"] == "RUNNING"
+            and abs(s["measurement"]["theta_rad"] - math.pi / 6) < 0.03, 30,
+            "theta to reach pi/6 through the tracker emulator")
+        assert max(settled["command"]["voltages_v"]) > 0.1  # real volts went to the board
+        daemon.http.post("/api/estop").raise_for_status()
+        vented = daemon.status()
+        assert vented["state"] == "ESTOP" and max(vented["command"]["voltages_v"]) == 0
