@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from labd.control import ControlOutput, PIDController
-from labd.daemon import Daemon, State, TransitionRefused
 from labd.core import Measurement, Reference
-from labd.daemon import DEFAULT_CONTROLLER
+from labd.daemon import DEFAULT_CONTROLLER, Daemon, State, TransitionRefused
 from labd.daemon._controllers import ControllerRejected, build_controller
 from labd.profiles import load_profile
 from labd.rig import RigSample, SimRig, build_rig

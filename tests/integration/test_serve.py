@@ -1,6 +1,7 @@
 """`labd serve` as a user runs it: a subprocess, its HTTP API, its WebSocket, a kill -9."""
 
 import csv
+import itertools
 import json
 import math
 import time
@@ -43,7 +44,7 @@ def test_websocket_telemetry_decimates_and_a_slow_client_never_stalls_the_loop(t
             fast.send("not json at all")  # clients' messages are dropped without harm
             fast.send(b"\x00\xff")
             ticks = [json.loads(fast.recv(timeout=5))["tick"] for _ in range(10)]
-            assert all(b - a == 4 for a, b in zip(ticks, ticks[1:], strict=False))
+            assert all(b - a == 4 for a, b in itertools.pairwise(ticks))
             first = daemon.status()["timing"]["ticks"]
             started = time.monotonic()
             # `slow` never reads: its queue overflows and drops; the loop goes on at 40 Hz.
