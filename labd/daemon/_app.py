@@ -104,6 +104,8 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
         app.state.daemon = daemon
         app.state.viz_url = None
         extras = _start_extras(app, daemon, settings, profile)
+        if app.state.viz_url:
+            log.info("3D view at %s", app.state.viz_url)
         task = asyncio.create_task(daemon.run(), name="labd-loop")
         try:
             yield
@@ -225,7 +227,7 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
                 if reader in done:
                     getter.cancel()
                     break
-                await websocket.send_json(getter.result())
+                await websocket.send_text(getter.result())
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:

@@ -11,6 +11,7 @@ they run on the same event loop, so a tick never sees half a change.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
@@ -79,10 +80,10 @@ class TelemetryQueue:
     """A per-client bounded queue that drops the oldest message when full."""
 
     every: int = 1
-    queue: asyncio.Queue[dict[str, Any]] = field(default_factory=lambda: asyncio.Queue(64))
+    queue: asyncio.Queue[str] = field(default_factory=lambda: asyncio.Queue(64))
     dropped: int = 0
 
-    def offer(self, message: dict[str, Any]) -> None:
+    def offer(self, message: str) -> None:
         """Enqueue without waiting; evict the oldest message if the client lags."""
         if self.queue.full():
             self.queue.get_nowait()
@@ -378,10 +379,11 @@ class Daemon:
         return disturbance.kind if disturbance is not None else "none"
 
     def _publish(self, snapshot: Snapshot) -> None:
-        message: dict[str, Any] | None = None
+        message: str | None = None
         for client in self.telemetry:
             if snapshot.tick % client.every == 0:
-                message = message or snapshot.to_json()
+                # Serialised once per tick, whatever the number of clients.
+                message = message or json.dumps(snapshot.to_json(), allow_nan=False)
                 client.offer(message)
         for subscriber in self.subscribers:
             try:

@@ -43,7 +43,9 @@ class SimRig(Rig):
     ) -> None:
         # Volts are only reported here (no board); nominal regulators when the profile has none.
         self.regulators = regulators if regulators is not None else RegulatorCalibration.nominal()
-        self.plant = Plant(chain, disturbance)
+        # 2.5 ms sub-steps: the prototype's slow modes are well resolved, and a tick costs
+        # ten ROS2 steps instead of twenty-five.
+        self.plant = Plant(chain, disturbance, max_step_s=2.5e-3)
         self.joints = chain.n
         self.c = moment_per_bar_n_m
         self.lag_s = regulator_lag_s

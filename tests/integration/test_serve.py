@@ -7,7 +7,7 @@ import math
 import time
 
 import pytest
-from served import Served
+from served import TOKEN, Served
 from websockets.sync.client import connect
 
 
@@ -74,3 +74,13 @@ def test_emulated_profile_runs_the_real_drivers_end_to_end(tmp_path) -> None:
         daemon.http.post("/api/estop").raise_for_status()
         vented = daemon.status()
         assert vented["state"] == "ESTOP" and max(vented["command"]["voltages_v"]) == 0
+
+
+def test_the_token_is_never_logged(tmp_path) -> None:
+    with Served(tmp_path) as daemon:
+        daemon.http.put("/api/setpoint", json={"theta_rad": 0.1}).raise_for_status()
+        daemon.http.put("/api/setpoint", json={"theta_rad": 0.1},
+                        headers={"Authorization": "Bearer guessed-wrong"})
+    log = daemon.log()
+    assert "profile sim" in log  # the log was captured
+    assert TOKEN not in log and "guessed-wrong" not in log
