@@ -1,16 +1,23 @@
-"""Load benchmark: `labd serve` on the sim profile, 10 WebSocket clients, 60 s RUNNING.
+"""Load and soak benchmark of `labd serve`: WebSocket clients, setpoint and gain changes.
 
-Run by hand:  .venv/bin/python benchmarks/daemon_load.py [--seconds 60] [--clients 10]
-Reports the loop's own period error, compute time and sensor-to-actuator latency
-(p50/p99/max from GET /api/status), overruns, messages the clients received, and the
-e-stop round trip (POST /api/estop until its reply: the daemon vents before replying),
-measured from this process over loopback, repeated after the load phase.
+Run by hand:
+  .venv/bin/python benchmarks/daemon_load.py                 # 60 s, sim, 10 clients (issue 4)
+  .venv/bin/python benchmarks/daemon_load.py --soak          # 600 s, emulated, 20 clients,
+                                                             # one slow, gains every second,
+                                                             # recorded (issue 6)
+Reports the loop's own period error, compute time and sensor-to-actuator latency (p50/p99/max
+from GET /api/status), overruns, the messages each client received, the daemon's resident
+memory over time, whether the run record has a row for every tick and every change as an
+event, and the e-stop round trip (POST /api/estop until its reply; the daemon vents before it
+replies), measured from this process over loopback after the load phase.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import csv
+import itertools
 import json
 import os
 import signal
@@ -34,31 +41,50 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def client(url: str, stop: asyncio.Event, counts: list[int], index: int) -> None:
-    async with websockets.connect(url) as ws:
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+async def reader(url: str, stop: asyncio.Event, counts: list[int], index: int,
+                 slow: bool) -> None:
+    async with websockets.connect(url, max_queue=4) as ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), timeout=1.0)
                 counts[index] += 1
+                if slow:
+                    await asyncio.sleep(0.5)  # a client that reads twice a second
             except TimeoutError:
                 continue
 
 
 async def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--clients", type=int, default=10)
-    parser.add_argument("--profile", default="sim")
+    parser.add_argument("--soak", action="store_true", help="the 10-minute soak of issue 6")
+    parser.add_argument("--seconds", type=float)
+    parser.add_argument("--clients", type=int)
+    parser.add_argument("--slow-clients", type=int)
+    parser.add_argument("--profile")
     args = parser.parse_args()
+    seconds = args.seconds or (600.0 if args.soak else 60.0)
+    clients = args.clients or (20 if args.soak else 10)
+    slow_clients = args.slow_clients if args.slow_clients is not None else (1 if args.soak else 0)
+    profile = args.profile or ("emulated" if args.soak else "sim")
+    change_gains = args.soak
     port = free_port()
     data = Path(tempfile.mkdtemp(prefix="labd-bench-"))
     env = dict(os.environ, LABD_TOKEN=TOKEN, LABD_DATA_DIR=str(data))
     labd = Path(sys.executable).with_name("labd")
-    proc = subprocess.Popen([str(labd), "serve", "--profile", args.profile, "--port", str(port),
+    proc = subprocess.Popen([str(labd), "serve", "--profile", profile, "--port", str(port),
                              "--no-viz"], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {TOKEN}"}
+    memory: list[tuple[float, float]] = []
+    changes = 0
     try:
         async with httpx.AsyncClient(base_url=base, headers=headers, timeout=5) as http:
             for _ in range(300):
@@ -68,21 +94,33 @@ async def main() -> None:
                 except httpx.TransportError:
                     await asyncio.sleep(0.1)
             await http.put("/api/setpoint", json={"theta_rad": 0.5236})
+            run = (await http.post("/api/runs", json={"note": "benchmark"})).json()
             await http.post("/api/arm")
             stop = asyncio.Event()
-            counts = [0] * args.clients
-            tasks = [asyncio.create_task(client(base.replace("http", "ws") + "/ws/telemetry",
-                                                stop, counts, i)) for i in range(args.clients)]
+            counts = [0] * clients
+            url = base.replace("http", "ws") + "/ws/telemetry"
+            tasks = [asyncio.create_task(reader(url, stop, counts, i, i < slow_clients))
+                     for i in range(clients)]
             started = time.monotonic()
             ticks0 = (await http.get("/api/status")).json()["timing"]["ticks"]
-            while time.monotonic() - started < args.seconds:
+            while (elapsed := time.monotonic() - started) < seconds:
                 await asyncio.sleep(1.0)
-                theta = 0.5236 if int(time.monotonic() - started) % 10 < 5 else 0.3927
+                second = int(elapsed)
+                theta = 0.5236 if second % 10 < 5 else 0.3927
                 await http.put("/api/setpoint", json={"theta_rad": theta})
+                changes += 1
+                if change_gains:
+                    kp = 1e-5 if second % 2 else 2.5e-5
+                    await http.put("/api/controller", json={"kind": "compact", "gains": {
+                        "kv": 1e-3, "kp": kp, "km": 20, "alpha": 10, "n": 3}})
+                    changes += 1
+                if second % 10 == 0:
+                    memory.append((elapsed, rss_mib(proc.pid)))
             status = (await http.get("/api/status")).json()
             stop.set()
             await asyncio.gather(*tasks)
             elapsed = time.monotonic() - started
+            await http.post("/api/runs/current/stop")
             round_trips = []
             for _ in range(20):
                 t0 = time.perf_counter()
@@ -95,16 +133,28 @@ async def main() -> None:
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=15)
+    folder = data / "runs" / run["id"]
+    with (folder / "samples.csv").open() as handle:
+        ticks_recorded = [int(row["tick"]) for row in csv.DictReader(handle)]
+    gaps = sum(1 for a, b in itertools.pairwise(ticks_recorded) if b != a + 1)
+    events = (folder / "events.jsonl").read_text().splitlines()
+    change_events = sum(1 for e in events if json.loads(e)["kind"] in ("setpoint", "controller"))
+    exit_info = json.loads((folder / "exit.json").read_text())
     timing = status["timing"]
-    print(f"profile {args.profile}, {args.clients} WebSocket clients, {elapsed:.0f} s RUNNING "
-          f"(state {status['state']})")
-    print(f"ticks {timing['ticks'] - ticks0} ({(timing['ticks'] - ticks0) / elapsed:.2f} Hz), "
-          f"overruns {timing['overruns']}")
+    ticks = timing["ticks"] - ticks0
+    print(f"profile {profile}, {clients} WebSocket clients ({slow_clients} slow), "
+          f"{elapsed:.0f} s RUNNING (state at the end {status['state']}), "
+          f"{changes} setpoint/gain changes")
+    print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}")
     for key in ("period_error_ms", "compute_ms", "latency_ms"):
         v = timing[key]
         print(f"{key:16s} p50 {v['p50']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
-    print(f"messages per client: min {min(counts)}, max {max(counts)} "
-          f"(ticks {timing['ticks'] - ticks0})")
+    print(f"messages per fast client: min {min(counts[slow_clients:])}, "
+          f"max {max(counts[slow_clients:])}; slow client(s): {counts[:slow_clients]}")
+    print("resident memory MiB: " + ", ".join(f"{t:.0f}s {m:.1f}" for t, m in memory))
+    print(f"run record: {len(ticks_recorded)} rows, {gaps} gaps in the tick sequence, "
+          f"{exit_info.get('rows_dropped', '?')} dropped; {change_events} of {changes} changes "
+          f"as events")
     round_trips.sort()
     print(f"e-stop round trip ms: median {statistics.median(round_trips):.2f}, "
           f"p95 {round_trips[int(0.95 * len(round_trips)) - 1]:.2f}, max {round_trips[-1]:.2f}")

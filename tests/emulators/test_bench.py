@@ -106,3 +106,39 @@ async def test_real_drivers_move_the_emulated_bench_and_its_watchdog_relaxes_it(
         finally:
             await tracker.stop()
             await board.close()
+
+
+async def test_scikit_surgerynditracker_sees_the_plant_through_labd_emulate_s_bench() -> None:
+    # The same bench `labd emulate` serves; an independent NDI client reads its tracker while
+    # labd's board driver holds the plant bent, and its angles are the plant's.
+    from test_aurora_emulator import _run_sksurgery
+
+    profile = load_profile("emulated", [REPOSITORY_PROFILES_DIR])
+    bench = Bench.from_profile(profile)
+    with bench:
+        board = await BoardDriver.open(bench.ports.board, watchdog_timeout_s=0.2)
+        try:
+            await board.clear_faults()
+            volts = volts_for_theta(0.5, 0.0)
+            for _ in range(24):
+                board.send_voltages(volts)
+                await asyncio.sleep(0.025)  # the control period, not synchronisation
+
+            async def keep_holding() -> None:
+                while True:
+                    board.send_voltages(volts)
+                    await asyncio.sleep(0.025)
+
+            holder = asyncio.create_task(keep_holding())
+            try:
+                frames = await asyncio.to_thread(_run_sksurgery, bench.ports.tracker, 5)
+            finally:
+                holder.cancel()
+            plant_theta = bench.state.theta
+        finally:
+            await board.close()
+    assert plant_theta == pytest.approx(0.5, abs=0.01)
+    for frame in frames:
+        quat = frame["tracking"][0][:4]
+        theta, _ = bending_angles(quat, bench.base)
+        assert math.degrees(abs(theta - plant_theta)) < 1.0  # tracker noise 0.2 deg RMS
