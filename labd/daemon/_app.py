@@ -24,10 +24,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from labd import __version__
 from labd.daemon._controllers import ControllerRejected
+from labd.daemon._figures import EmptyRun, render_run_figures
 from labd.daemon._loop import Daemon, TelemetryQueue, TransitionRefused
 from labd.daemon._recorder import RecordingError, RunNotFound, RunRecorder
 from labd.daemon._settings import Settings
-from labd.model import Disturbance
+from labd.model import Disturbance, DisturbanceKind
 from labd.profiles import Profile, load_profile
 from labd.rig import SimRig, build_rig
 from labd.viz import VizServer
@@ -116,7 +117,7 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
                 await task
             for stop in reversed(extras):
                 with contextlib.suppress(Exception):
-                    stop()
+                    await asyncio.to_thread(stop)  # the 3D view's stop can take seconds
             await rig.stop()
 
     app = FastAPI(title="labd", version=__version__, lifespan=lifespan,
@@ -305,34 +306,27 @@ def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings,
     stops: list[Any] = []
     recorder = RunRecorder(settings.data_dir, clock=lambda: daemon.clock() - daemon.started_s)
     app.state.recorder = recorder
-    daemon.subscribers.append(_RecorderTap(recorder))
+    daemon.subscribers.append(recorder)  # records only while a run is open; never blocks
     previous = daemon.on_event
 
     def on_event(kind: str, detail: dict[str, Any], client: str | None) -> None:
         if previous is not None:
             previous(kind, detail, client)
-        if recorder.current is not None:
+        if recorder.recording:
             recorder.event(kind, detail, client)
 
     daemon.on_event = on_event
-    stops.append(lambda: recorder.current is not None and recorder.stop("daemon shutdown"))
+    stops.append(recorder.close)
     if settings.viz:
-        viz = VizServer(daemon.chain, host=settings.viz_host, port=settings.viz_port)
+        # On the bench only the tip is measured: the shape comes from (21) with the estimate,
+        # read as the paper's experiments' disturbance, a tip mass.
+        assumed: DisturbanceKind = "none" if isinstance(daemon.rig, SimRig) else "tip_force"
+        viz = VizServer(daemon.chain, host=settings.viz_host, port=settings.viz_port,
+                        assumed_disturbance=assumed)
         app.state.viz_url = viz.url
         daemon.subscribers.append(viz)
         stops.append(viz.stop)
     return stops
-
-
-class _RecorderTap:
-    """Feeds snapshots to the recorder while a run is open."""
-
-    def __init__(self, recorder: Any) -> None:
-        self.recorder = recorder
-
-    def publish(self, snapshot: Any) -> None:
-        if self.recorder.current is not None:
-            self.recorder.record(snapshot)
 
 
 def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
@@ -370,7 +364,12 @@ def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
         recorder = recorder_of(request)
         if recorder.current is None:
             raise HTTPException(409, detail="no run is recording")
-        return _run_json(await asyncio.to_thread(recorder.stop, "stopped"))
+        run = await asyncio.to_thread(recorder.stop, "stopped")
+        # The paper-style panels, for the dashboard's list of finished runs.
+        with contextlib.suppress(EmptyRun):
+            await asyncio.to_thread(render_run_figures, recorder.run_dir(run.id))
+            run = recorder.get_run(run.id)
+        return _run_json(run)
 
     @app.get("/api/runs", tags=["runs"])
     async def list_runs(request: Request) -> Any:

@@ -51,8 +51,8 @@ def build_controller(
         return section.build(chain, Disturbance())
     except ValidationError as exc:
         first = exc.errors()[0]
-        location = ".".join(str(x) for x in first["loc"]) or "gains"
-        field = "kind" if location == "kind" else f"gains.{location}"
+        location = ".".join(str(x) for x in first["loc"])
+        field = "kind" if location == "kind" else f"gains.{location}" if location else "gains"
         raise ControllerRejected(field, str(first["msg"]).removeprefix("Value error, ")) from exc
     except ValueError as exc:
         raise ControllerRejected("gains", str(exc)) from exc

@@ -24,7 +24,7 @@ from labd.hardware import (
     open_transport,
 )
 from labd.hardware.aurora import HandleStatus, PortStatus
-from labd.hardware.board import BoardDriver, BoardState
+from labd.hardware.board import BoardDisconnected, BoardDriver, BoardState, Fault
 from labd.model import BaseFrame, Chain, Vector, bending_angles, register_base_frame
 from labd.profiles import Profile
 from labd.rig._base import VENTED, Actuation, Rig, RigSample, as_triple
@@ -91,12 +91,23 @@ class HardwareRig(Rig):
             self.bench.stop()
 
     def request_arm(self) -> None:
-        """Clear the board's latched faults (it boots tripped) before the first command."""
+        """Make the board ready before the first command (on an explicit arm only).
+
+        Reopen its port if it was lost (cable pulled and put back), set its watchdog again
+        (a reboot resets it) and clear its latched faults (it boots tripped).
+        """
         if self.board is not None:
-            self._arming = asyncio.get_running_loop().create_task(self.board.clear_faults())
+            self._arming = asyncio.get_running_loop().create_task(self._prepare(self.board))
+
+    async def _prepare(self, board: BoardDriver) -> None:
+        if not board.link.connected:
+            await board.reconnect()  # vents and configures the watchdog
+        elif board.watchdog_timeout_s is not None:
+            await board.configure(board.watchdog_timeout_s)
+        await board.clear_faults()
 
     def arm_ready(self) -> bool:
-        """The clear-faults request was acknowledged."""
+        """The board's preparation for arming succeeded."""
         task = self._arming
         return task is not None and task.done() and not task.cancelled() and (
             task.exception() is None)
@@ -133,18 +144,28 @@ class HardwareRig(Rig):
     def vent(self) -> Actuation:
         """Zero volts now (the board vents at 0 V)."""
         if self.board is not None:
-            self.board.send_voltages((0.0, 0.0, 0.0))
+            # A lost port cannot be told: the board's watchdog vents it (problem() says so).
+            with contextlib.suppress(BoardDisconnected):
+                self.board.send_voltages((0.0, 0.0, 0.0))
         return VENTED
 
     def problem(self) -> str | None:
-        """Board silent or tripped, or tracker reconnecting."""
-        if self.board is not None:
-            if self.board.link.silent:
+        """Board lost, silent, tripped or not made ready; tracker reconnecting or failed."""
+        board, arming = self.board, self._arming
+        if board is not None and not (arming is not None and not arming.done()):
+            if arming is not None and not arming.cancelled() and arming.exception() is not None:
+                return f"board: arming failed: {arming.exception()}"
+            if not board.link.connected:
+                return "board: port lost (cable pulled or board gone)"
+            if board.link.silent:
                 return "board: not acknowledging commands"
-            snapshot = self.board.snapshot
+            snapshot = board.snapshot
             if (snapshot is not None and snapshot.state is BoardState.TRIPPED
                     and self.arm_ready()):
-                return f"board: tripped ({snapshot.faults!r})"
-        if self.tracker is not None and self.tracker.state is not DriverState.STREAMING:
-            return f"tracker: {self.tracker.state.value}"
+                what = "rebooted" if snapshot.faults & Fault.POWER_ON else "tripped"
+                return f"board: {what} ({snapshot.faults.name})"
+        tracker = self.tracker
+        if tracker is not None and tracker.state is not DriverState.STREAMING:
+            cause = f" after {tracker.last_error}" if tracker.last_error is not None else ""
+            return f"tracker: {tracker.state.value}{cause}"
         return None

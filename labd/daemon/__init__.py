@@ -1,0 +1,34 @@
+"""The daemon: loop, state machine, FastAPI app, WebSocket fan-out, run records, figures."""
+
+from labd.daemon._app import create_app
+from labd.daemon._figures import EmptyRun, render_run_figures
+from labd.daemon._loop import DEFAULT_CONTROLLER, Daemon, TransitionRefused
+from labd.daemon._recorder import (
+    RecordingError,
+    RunInfo,
+    RunNotFound,
+    RunRecorder,
+    read_events,
+    read_samples,
+)
+from labd.daemon._settings import Settings, is_loopback
+from labd.daemon._snapshot import Snapshot, State
+
+__all__ = [
+    "DEFAULT_CONTROLLER",
+    "Daemon",
+    "EmptyRun",
+    "RecordingError",
+    "RunInfo",
+    "RunNotFound",
+    "RunRecorder",
+    "Settings",
+    "Snapshot",
+    "State",
+    "TransitionRefused",
+    "create_app",
+    "is_loopback",
+    "read_events",
+    "read_samples",
+    "render_run_figures",
+]

@@ -1,0 +1,599 @@
+"""Run records: one folder of plain files per run, written so that a crash corrupts nothing.
+
+``<data_dir>/runs/<id>/`` holds
+
+- ``metadata.json``: written once, atomically, when the run starts (profile, controller and gains,
+  labd version, simulated or real, start time, the user's note and free metadata);
+- ``samples.csv``: one row per Snapshot. Columns are the Snapshot's fields in order, with
+  ``pressures_bar.0..2``, ``voltages_v.0..2``, ``u_terms.<name>`` and ``q1..qn`` flattened;
+  ``None`` is an empty cell, booleans are ``1``/``0``, line breaks in text become spaces (one
+  row a line);
+- ``events.jsonl``: one JSON object a line: ``t`` (the daemon's time, as in the samples),
+  ``wall`` (UTC), ``kind``, ``detail``, ``client``;
+- ``exit.json``: written atomically at the end (status, rows written and dropped, end time).
+  A folder without it is a run that never ended: reported as ``"interrupted"``.
+
+The loop calls :meth:`RunRecorder.record` at 40 Hz: it only puts the Snapshot on a bounded queue
+(a full queue drops the row and counts it) and never raises. A writer thread turns rows into
+whole CSV lines and appends each batch with a single ``os.write``, then ``fsync``s, every
+``flush_interval_s`` (0.5 s): a killed process loses at most that much, and never leaves half
+a line behind it (the readers here also drop an unterminated last line, should one appear).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import enum
+import io
+import json
+import math
+import os
+import queue
+import re
+import secrets
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from labd import __version__
+from labd.core import LabdError
+from labd.daemon._snapshot import Snapshot
+
+__all__ = [
+    "DEFAULT_TERM_NAMES",
+    "RecordingError",
+    "RunInfo",
+    "RunNotFound",
+    "RunRecorder",
+    "read_events",
+    "read_samples",
+]
+
+#: ``u_terms`` every labd controller may report (compact and energy shaping, PID). They always
+#: get a column, so switching controllers mid-run keeps the header valid; other names get a
+#: column only if the run's first Snapshot has them.
+DEFAULT_TERM_NAMES: tuple[str, ...] = (
+    "u_es", "u_di", "u_tilde", "proportional", "derivative", "integral",
+)
+
+_ID = re.compile(r"^\d{8}T\d{6}Z-[0-9a-f]{4}$")
+_FIELDS = tuple(f.name for f in dataclasses.fields(Snapshot))
+_TRIPLES = ("pressures_bar", "voltages_v")
+_STOP = object()
+_LIVE_FILES = ("events.jsonl", "metadata.json", "samples.csv")  # no disk access per tick
+
+
+class RunNotFound(LabdError, LookupError):
+    """No run with that id (or the id is not a run id at all)."""
+
+
+class RecordingError(LabdError, RuntimeError):
+    """A request that does not fit the recorder's state (start while recording, stop while not)."""
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """One run as its folder describes it.
+
+    ``status`` is ``"recording"`` for the current run, the exit status for a finished one and
+    ``"interrupted"`` for a folder without ``exit.json``. Times are ISO 8601 UTC. ``rows_written``
+    and ``rows_dropped`` are ``None`` when unknown (an interrupted run).
+    """
+
+    id: str
+    path: Path
+    status: str
+    started_at: str
+    ended_at: str | None
+    note: str | None
+    metadata: dict[str, Any]
+    rows_written: int | None
+    rows_dropped: int | None
+    files: tuple[str, ...]
+    error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict for the API (the folder's path left out)."""
+        out = dataclasses.asdict(self)
+        del out["path"]
+        out["files"] = list(self.files)
+        return out
+
+
+class RunRecorder:
+    """Records at most one run at a time into ``data_dir/runs/``.
+
+    ``clock`` gives the ``t`` of events (the daemon's clock, the time base of ``Snapshot.t``);
+    without one, an event takes the ``t`` of the last recorded Snapshot (``None`` before the
+    first). ``queue_size`` bounds the rows waiting for the writer (4096 is 100 s at 40 Hz).
+    :meth:`start` and :meth:`stop` touch the disk (and ``stop`` waits for the writer): from
+    asyncio, call them through ``asyncio.to_thread``.
+    """
+
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        clock: Callable[[], float] | None = None,
+        flush_interval_s: float = 0.5,
+        queue_size: int = 4096,
+        term_names: Iterable[str] = DEFAULT_TERM_NAMES,
+        wall_clock: Callable[[], datetime] | None = None,
+    ) -> None:
+        if not 0 < flush_interval_s <= 1.0:
+            raise ValueError("flush_interval_s must be in (0, 1] s: a crash may lose that much")
+        self.runs_dir = Path(data_dir) / "runs"
+        self._clock = clock
+        self._flush_interval_s = flush_interval_s
+        self._queue_size = queue_size
+        self._term_names = tuple(term_names)
+        self._wall_clock = wall_clock or (lambda: datetime.now(UTC))
+        self._writer: _Writer | None = None
+        self._lock = threading.Lock()
+
+    # -- the run being recorded ------------------------------------------------------------
+
+    def start(
+        self,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        note: str | None = None,
+        user_metadata: Mapping[str, Any] | None = None,
+    ) -> RunInfo:
+        """Open a new run folder and start recording into it.
+
+        ``metadata`` is what the daemon knows (``profile``, ``controller``, ``gains``,
+        ``simulated``, ...); ``note`` and ``user_metadata`` are the user's, kept apart under
+        ``note`` and ``user`` so they can never overwrite the daemon's (given, they replace
+        those keys of ``metadata``). ``id``, ``labd_version`` and ``started_at`` are set here.
+        Raises :class:`RecordingError` while a run is being recorded, ``ValueError`` if the
+        metadata is not JSON (NaN included).
+        """
+        with self._lock:
+            if self._writer is not None:
+                raise RecordingError(f"run {self._writer.run_id} is being recorded; stop it first")
+            now = self._wall_clock()
+            content: dict[str, Any] = dict(metadata or {})
+            content.update(labd_version=__version__, started_at=now.isoformat())
+            if note is not None or "note" not in content:
+                content["note"] = note
+            if user_metadata is not None or "user" not in content:
+                content["user"] = dict(user_metadata or {})
+            try:
+                json.dumps(content, allow_nan=False)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"run metadata is not JSON: {exc}") from exc
+            self.runs_dir.mkdir(parents=True, exist_ok=True)
+            path = self._new_folder(now)
+            content = {"id": path.name, **content}
+            _write_atomic(path / "metadata.json", json.dumps(content, indent=2) + "\n")
+            writer = _Writer(
+                path, content, self._term_names, self._flush_interval_s, self._queue_size,
+            )
+            writer.start()
+            self._writer = writer
+            return self._info_of_current(writer)
+
+    def record(self, snapshot: Snapshot) -> None:
+        """Queue one Snapshot for the current run; never blocks, never raises."""
+        writer = self._writer
+        if writer is not None:
+            writer.offer(snapshot)
+
+    publish = record  # the loop's Subscriber protocol
+
+    def event(
+        self, kind: str, detail: Any = None, client: str | None = None, *, t: float | None = None
+    ) -> None:
+        """Append an event to the current run; a no-op when nothing is recorded.
+
+        ``kind``: ``"setpoint"``, ``"controller"``, ``"arm"``, ``"estop"``, ``"fault"``, ...;
+        ``detail``: anything JSON can hold (others become strings); ``client``: who caused it.
+        Never blocks on disk, never raises.
+        """
+        writer = self._writer
+        if writer is None:
+            return
+        try:
+            if t is None:
+                t = self._clock() if self._clock is not None else writer.last_t
+            line = {
+                "t": t, "wall": self._wall_clock().isoformat(), "kind": str(kind),
+                "detail": _jsonable(detail), "client": client,
+            }
+            writer.events.append(json.dumps(line, default=str, allow_nan=False) + "\n")
+        except Exception:  # recording must never break the caller
+            writer.events_refused += 1
+
+    def stop(self, status: str = "stopped") -> RunInfo:
+        """Finish the current run: drain the queue, write ``exit.json``. Blocks until done.
+
+        Raises :class:`RecordingError` when no run is being recorded.
+        """
+        with self._lock:
+            writer = self._writer
+            if writer is None:
+                raise RecordingError("no run is being recorded")
+            self._writer = None
+            writer.finish()
+            exit_content = {
+                "status": status,
+                "ended_at": self._wall_clock().isoformat(),
+                "rows_written": writer.rows_written,
+                "rows_dropped": writer.rows_dropped,
+                "events_dropped": writer.events_dropped,
+                "error": writer.error,
+            }
+            _write_atomic(writer.path / "exit.json", json.dumps(exit_content, indent=2) + "\n")
+            return self._read(writer.path)
+
+    def close(self) -> None:
+        """End the current run, if any, as ``"daemon shutdown"``."""
+        if self._writer is not None:
+            with contextlib.suppress(RecordingError):  # stopped meanwhile by another thread
+                self.stop("daemon shutdown")
+
+    @property
+    def recording(self) -> bool:
+        """Whether a run is being recorded (for a per-tick check: cheaper than ``current``)."""
+        return self._writer is not None
+
+    @property
+    def current(self) -> RunInfo | None:
+        """The run being recorded, with live row counts, or ``None``; cheap (no disk access)."""
+        writer = self._writer
+        return None if writer is None else self._info_of_current(writer)
+
+    # -- every run on disk -----------------------------------------------------------------
+
+    def list_runs(self) -> list[RunInfo]:
+        """Every run in the data folder, newest first; unreadable folders are skipped."""
+        if not self.runs_dir.is_dir():
+            return []
+        runs = []
+        for path in self.runs_dir.iterdir():
+            if _ID.match(path.name) and path.is_dir():
+                try:
+                    runs.append(self._read(path))
+                except RunNotFound:
+                    continue
+        return sorted(runs, key=lambda r: (r.started_at, r.id), reverse=True)
+
+    def get_run(self, run_id: str) -> RunInfo:
+        """One run, with its files; :class:`RunNotFound` if there is none.
+
+        For an interrupted run, ``rows_written`` counts the complete rows on disk.
+        """
+        return self._read(self.run_dir(run_id), count_rows=True)
+
+    def run_dir(self, run_id: str) -> Path:
+        """The folder of an existing run; the id is checked first, so no path escapes."""
+        if not isinstance(run_id, str) or not _ID.match(run_id):
+            raise RunNotFound(f"not a run id: {run_id!r}")
+        path = self.runs_dir / run_id
+        if not path.is_dir():
+            raise RunNotFound(f"no run {run_id}")
+        return path
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _new_folder(self, now: datetime) -> Path:
+        stamp = now.astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
+        while True:
+            path = self.runs_dir / f"{stamp}-{secrets.token_hex(2)}"
+            try:
+                path.mkdir()
+            except FileExistsError:
+                continue
+            return path
+
+    def _info_of_current(self, writer: _Writer) -> RunInfo:
+        content = writer.metadata
+        return RunInfo(
+            id=writer.run_id, path=writer.path, status="recording",
+            started_at=content["started_at"], ended_at=None, note=content.get("note"),
+            metadata=dict(content), rows_written=writer.rows_written,
+            rows_dropped=writer.rows_dropped, files=_LIVE_FILES, error=writer.error,
+        )
+
+    def _read(self, path: Path, *, count_rows: bool = False) -> RunInfo:
+        writer = self._writer
+        if writer is not None and writer.path == path:
+            return self._info_of_current(writer)
+        try:
+            content = json.loads((path / "metadata.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise RunNotFound(f"run {path.name}: unreadable metadata.json ({exc})") from exc
+        exit_path = path / "exit.json"
+        end: dict[str, Any] = {}
+        if exit_path.exists():
+            try:
+                end = json.loads(exit_path.read_text())
+            except (OSError, ValueError):
+                end = {"status": "interrupted", "error": "unreadable exit.json"}
+        rows_written = end.get("rows_written")
+        if rows_written is None and count_rows:
+            rows_written = _count_rows(path / "samples.csv")
+        return RunInfo(
+            id=path.name, path=path, status=str(end.get("status", "interrupted")),
+            started_at=str(content.get("started_at", "")), ended_at=end.get("ended_at"),
+            note=content.get("note"), metadata=content,
+            rows_written=rows_written, rows_dropped=end.get("rows_dropped"),
+            files=_files(path), error=end.get("error"),
+        )
+
+
+class _Writer:
+    """The writer thread of one run: queue in, whole lines out, flushed every interval."""
+
+    def __init__(
+        self, path: Path, metadata: dict[str, Any], term_names: tuple[str, ...],
+        flush_interval_s: float, queue_size: int,
+    ) -> None:
+        self.path = path
+        self.run_id = path.name
+        self.metadata = metadata
+        self.rows_written = 0
+        # Each counter has one writing thread: the caller's (offer, event) or the writer's.
+        self.rows_refused = 0
+        self.rows_lost = 0
+        self.events_refused = 0
+        self.events_lost = 0
+        self.error: str | None = None
+        self.last_t: float | None = None
+        self.events: deque[str] = deque()
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=queue_size)
+        self._term_names = term_names
+        self._interval = flush_interval_s
+        self._header: list[str] | None = None
+        self._columns: list[tuple[str, str]] = []
+        self._finished = False
+        self._fds = {
+            name: os.open(path / name, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            for name in ("samples.csv", "events.jsonl")
+        }
+        self._thread = threading.Thread(
+            target=self._run, name=f"labd-recorder-{self.run_id}", daemon=True
+        )
+
+    @property
+    def rows_dropped(self) -> int:
+        return self.rows_refused + self.rows_lost
+
+    @property
+    def events_dropped(self) -> int:
+        return self.events_refused + self.events_lost
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def offer(self, snapshot: Snapshot) -> None:
+        if self._finished:
+            return
+        try:
+            self.last_t = snapshot.t
+            self._queue.put_nowait(snapshot)
+        except Exception:  # queue.Full, or anything else: never let recording break the loop
+            self.rows_refused += 1
+
+    def finish(self) -> None:
+        self._finished = True
+        # On a full queue the thread sees _finished at its next wake-up and drains what is left.
+        with contextlib.suppress(queue.Full):
+            self._queue.put_nowait(_STOP)
+        self._thread.join()
+        for fd in self._fds.values():
+            os.close(fd)
+
+    def _run(self) -> None:
+        lines = io.StringIO()
+        csv_writer = csv.writer(lines, lineterminator="\n")
+        pending = 0
+        next_flush = time.monotonic() + self._interval
+        while True:
+            timeout = max(0.0, next_flush - time.monotonic())
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            stopping = item is _STOP or (self._finished and self._queue.empty())
+            if isinstance(item, Snapshot):
+                pending += self._add_row(csv_writer, item)
+            if stopping:
+                while True:  # rows queued after a full queue refused _STOP
+                    try:
+                        rest = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if isinstance(rest, Snapshot):
+                        pending += self._add_row(csv_writer, rest)
+            if stopping or time.monotonic() >= next_flush:
+                if self._header is None and stopping:
+                    csv_writer.writerow(self._make_header(None))
+                self._flush(lines, pending, fsync=True)
+                lines.seek(0)
+                lines.truncate()
+                pending = 0
+                next_flush = time.monotonic() + self._interval
+            if stopping:
+                return
+
+    def _add_row(self, csv_writer: Any, snapshot: Snapshot) -> int:
+        try:
+            if self._header is None:
+                csv_writer.writerow(self._make_header(snapshot))
+            csv_writer.writerow(self._row(snapshot))
+            return 1
+        except Exception as exc:  # a malformed snapshot: count it, keep recording
+            self.rows_lost += 1
+            self.error = self.error or f"row not written: {exc!r}"
+            return 0
+
+    def _make_header(self, first: Snapshot | None) -> list[str]:
+        terms = list(self._term_names)
+        n_q = 0
+        if first is not None:
+            terms += sorted(set(first.u_terms) - set(terms))
+            n_q = len(first.q) if first.q is not None else 0
+        columns: list[tuple[str, str]] = []
+        for name in _FIELDS:
+            if name in _TRIPLES:
+                columns += [(name, str(i)) for i in range(3)]
+            elif name == "u_terms":
+                columns += [("u_terms", term) for term in terms]
+            elif name == "q":
+                columns += [("q", str(i)) for i in range(n_q)]
+            else:
+                columns.append((name, ""))
+        self._columns = columns
+        self._header = [_column_name(field, key) for field, key in columns]
+        return self._header
+
+    def _row(self, snapshot: Snapshot) -> list[str]:
+        row = []
+        for name, key in self._columns:
+            value = getattr(snapshot, name)
+            if name == "u_terms":
+                value = value.get(key)
+            elif key:  # pressures, voltages, q
+                index = int(key)
+                value = value[index] if value is not None and index < len(value) else None
+            row.append(_cell(value))
+        return row
+
+    def _flush(self, lines: io.StringIO, pending: int, *, fsync: bool) -> None:
+        data = lines.getvalue().encode()
+        events = []
+        while self.events:
+            events.append(self.events.popleft())
+        try:
+            if data:
+                _write_all(self._fds["samples.csv"], data)
+            if events:
+                _write_all(self._fds["events.jsonl"], "".join(events).encode())
+            if fsync:
+                for fd in self._fds.values():
+                    os.fsync(fd)
+        except OSError as exc:  # disk full, ...: the rows are lost, the loop goes on
+            self.rows_lost += pending
+            self.events_lost += len(events)
+            self.error = self.error or f"write failed: {exc}"
+            return
+        self.rows_written += pending
+
+
+def _column_name(field: str, key: str) -> str:
+    if field == "q":
+        return f"q{int(key) + 1}"
+    return f"{field}.{key}" if key else field
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, enum.Enum):
+        return str(value.value)
+    if isinstance(value, float):
+        return float.__repr__(value)  # also for numpy floats, whose repr names the type
+    # One row a line, so line-based tools (and the crash-tolerant readers) see whole rows.
+    return str(value).replace("\r", " ").replace("\n", " ")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return value.value
+    return value
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        written = os.write(fd, view)
+        view = view[written:]
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    tmp.replace(path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _files(path: Path) -> tuple[str, ...]:
+    try:
+        names = [p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file()]
+    except OSError:
+        return ()
+    return tuple(sorted(n for n in names if not n.split("/")[-1].startswith(".")))
+
+
+def _count_rows(path: Path) -> int | None:
+    try:
+        with path.open("rb") as handle:
+            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: handle.read(1 << 20), b""))
+    except OSError:
+        return None
+    return max(0, lines - 1)
+
+
+def read_samples(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """The header and rows of a ``samples.csv`` (``path``: the file or its run folder).
+
+    Cells stay strings (empty for ``None``). An unterminated last line, which only a crash in
+    the middle of a write could leave, is dropped; so is a row of the wrong length.
+    """
+    if path.is_dir():
+        path = path / "samples.csv"
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    if header is None:
+        return [], []
+    rows = [dict(zip(header, row, strict=True)) for row in reader if len(row) == len(header)]
+    return header, rows
+
+
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """The events of a run (``path``: the ``events.jsonl`` file or its run folder).
+
+    Lines that do not parse (an unterminated last line after a crash) are skipped.
+    """
+    if path.is_dir():
+        path = path / "events.jsonl"
+    if not path.exists():
+        return []
+    events = []
+    for line in path.read_text().splitlines(keepends=True):
+        if not line.endswith("\n"):
+            continue
+        try:
+            item = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(item, dict):
+            events.append(item)
+    return events

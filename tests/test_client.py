@@ -1,0 +1,339 @@
+"""labd.client against a real ``labd serve`` on the simulated profile (and a mock transport)."""
+
+from __future__ import annotations
+
+import ast
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from labd.client import (
+    LabdAPIError,
+    LabdAuthError,
+    LabdClient,
+    LabdConnectionError,
+    LabdStateError,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "client-test-token"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class Served:
+    def __init__(self, process: subprocess.Popen[str], url: str, data_dir: Path) -> None:
+        self.process, self.url, self.data_dir = process, url, data_dir
+
+
+@contextlib.contextmanager
+def serve(data_dir: Path) -> Iterator[Served]:
+    """``labd serve`` on the sim profile, on a free port, recording into ``data_dir``."""
+    port = free_port()
+    env = {**os.environ, "LABD_TOKEN": TOKEN, "LABD_DATA_DIR": str(data_dir)}
+    log_path = data_dir.parent / f"serve-{port}.log"  # a file: logging can never block it
+    with log_path.open("w") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "labd", "serve", "--port", str(port), "--no-viz"],
+            stdout=log, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT,
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # wait for the first answer (readiness poll, with a deadline)
+            assert process.poll() is None, log_path.read_text()
+            try:
+                httpx.get(f"{url}/api/status", timeout=1).raise_for_status()
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline, "labd serve never answered"
+                time.sleep(0.1)
+        banner = log_path.read_text().splitlines()[0]
+        assert f"127.0.0.1:{port}" in banner and str(data_dir) in banner, banner
+        yield Served(process, url, data_dir)
+    finally:
+        if process.poll() is None:
+            process.terminate()
+        try:
+            process.wait(15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    with serve(tmp_path_factory.mktemp("labd-data")) as daemon:
+        yield daemon
+
+
+@pytest.fixture
+def lab(served: Served) -> Iterator[LabdClient]:
+    """A client with write access, the daemon brought back to IDLE and not recording."""
+    with LabdClient(served.url, token=TOKEN, name="test_client") as client:
+        state = client.state()
+        if state == "ESTOP":
+            client.reset_estop()
+        elif state != "IDLE":
+            client.disarm()
+        if client.status()["recording"] is not None:
+            client.stop_run()
+        client.set_setpoint(0.0)
+        client.set_disturbance("none", 0.0)
+        yield client
+
+
+def test_status_reports_the_simulated_rig(lab: LabdClient) -> None:
+    status = lab.status()
+    assert status["state"] == "IDLE" and status["simulated"] is True
+    assert status["profile"] == "sim" and status["setpoint"]["theta_rad"] == 0.0
+
+
+def test_arm_step_to_pi_over_2_and_settle(lab: LabdClient) -> None:
+    assert lab.arm() in ("ARMED", "RUNNING")
+    lab.wait_for_state("RUNNING", timeout_s=5)
+    assert lab.set_setpoint(math.pi / 2)["theta_rad"] == pytest.approx(math.pi / 2)
+    settle_s = lab.wait_until_settled(tolerance_rad=0.02, hold_s=0.5, timeout_s=20)
+    assert 0.0 < settle_s < 20
+    theta = lab.status()["measurement"]["theta_rad"]
+    assert theta == pytest.approx(math.pi / 2, abs=0.03)
+    assert lab.disarm() == "IDLE"
+
+
+def test_writes_without_the_token_raise_an_auth_error_but_estop_works(
+    served: Served, lab: LabdClient
+) -> None:
+    with LabdClient(served.url, token="", name="anonymous") as anonymous:
+        with pytest.raises(LabdAuthError) as caught:
+            anonymous.arm()
+        assert caught.value.status_code == 401 and "token" in caught.value.message
+        assert isinstance(caught.value, PermissionError) and isinstance(caught.value, LabdAPIError)
+        assert anonymous.state() == "IDLE"
+        assert anonymous.estop() == "ESTOP"
+    assert lab.reset_estop() == "IDLE"
+
+
+def test_invalid_input_names_the_field_and_changes_nothing(lab: LabdClient) -> None:
+    with pytest.raises(LabdAPIError) as caught:
+        lab.set_setpoint(10.0)
+    assert caught.value.status_code == 422 and "theta_rad" in caught.value.message
+    assert lab.status()["setpoint"]["theta_rad"] == 0.0
+
+
+def test_a_refused_transition_carries_the_daemons_reason(lab: LabdClient) -> None:
+    with pytest.raises(LabdAPIError) as caught:
+        lab.disarm()  # from IDLE
+    assert caught.value.status_code == 409 and "IDLE" in caught.value.message
+
+
+def test_controller_changes_return_the_stability_warnings(lab: LabdClient) -> None:
+    before = lab.status()["controller"]
+    warnings = lab.set_controller("pid", Kp=0.2, Kv=0.05, Ki=10.0)
+    assert isinstance(warnings, list) and all(isinstance(w, str) for w in warnings)
+    assert lab.status()["controller"]["kind"] == "pid"
+    with pytest.raises(LabdAPIError) as caught:
+        lab.set_controller("compact", kv=-1.0)
+    assert caught.value.status_code == 422
+    lab.set_controller(before["kind"], **before["gains"])
+    assert lab.status()["controller"]["gains"] == before["gains"]
+
+
+def test_waiting_on_a_halted_daemon_fails_fast(lab: LabdClient) -> None:
+    lab.estop()
+    with pytest.raises(LabdStateError, match="ESTOP"):
+        lab.wait_for_state("RUNNING", timeout_s=5)
+    with pytest.raises(LabdStateError):
+        lab.wait_until_settled(timeout_s=5)
+    lab.wait_for_state("ESTOP", timeout_s=1)
+    assert lab.reset_estop() == "IDLE"
+
+
+def test_waiting_times_out(lab: LabdClient) -> None:
+    with pytest.raises(TimeoutError, match="IDLE"):
+        lab.wait_for_state("RUNNING", timeout_s=0.2)
+    lab.arm()
+    lab.wait_for_state("RUNNING", timeout_s=5)
+    lab.set_setpoint(0.4)
+    with pytest.raises(TimeoutError, match="did not settle"):
+        lab.wait_until_settled(tolerance_rad=1e-12, hold_s=1.0, timeout_s=0.3)
+
+
+def test_a_recorded_run_yields_samples_and_events(served: Served, lab: LabdClient) -> None:
+    run = lab.start_run(note="client test", operator="ci")
+    assert run["status"] == "recording"
+    lab.arm()
+    lab.wait_for_state("RUNNING", timeout_s=5)
+    lab.set_setpoint(math.pi / 8)
+    lab.wait_until_settled(tolerance_rad=0.05, hold_s=0.3, timeout_s=20)
+    assert lab.set_disturbance("tip_force", -0.002, onset_s=0.1)["kind"] == "tip_force"
+    lab.set_disturbance("none", 0.0)
+    done = lab.stop_run()
+    assert done["id"] == run["id"] and done["status"] == "stopped"
+    assert (served.data_dir / "runs" / run["id"] / "exit.json").is_file()
+    assert run["id"] in [r["id"] for r in lab.runs()]
+    assert lab.run(run["id"])["metadata"]["user"] == {"operator": "ci"}
+
+    rows = lab.samples(run["id"])
+    assert len(rows) == done["rows_written"] > 10
+    assert all(isinstance(v, float) for v in rows[-1].values())
+    assert "state" not in rows[0] and {"t", "theta", "theta_d", "u", "q1"} <= set(rows[0])
+    assert rows[-1]["theta_d"] == pytest.approx(math.pi / 8)
+    kinds = [(e["kind"], e["client"]) for e in lab.events(run["id"])]
+    assert {"arm", "setpoint", "disturbance"} <= {k for k, _ in kinds}
+    assert all("test_client" in c for k, c in kinds if k in ("arm", "setpoint"))
+
+
+def test_a_killed_daemon_leaves_a_readable_record_missing_at_most_a_second(
+    tmp_path: Path,
+) -> None:
+    with serve(tmp_path / "data") as daemon, \
+            LabdClient(daemon.url, token=TOKEN) as lab:
+        run_id = lab.start_run(note="to be killed")["id"]
+        lab.arm()
+        lab.wait_for_state("RUNNING", timeout_s=5)
+        lab.set_setpoint(math.pi / 6)
+        deadline = time.monotonic() + 20
+        while (status := lab.status())["recording"]["rows_written"] < 60:  # 1.5 s on disk
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        ticks_before_kill = status["timing"]["ticks"]
+        daemon.process.send_signal(signal.SIGKILL)
+        assert daemon.process.wait(10) == -signal.SIGKILL
+
+    folder = tmp_path / "data" / "runs" / run_id
+    text = (folder / "samples.csv").read_text()
+    assert text.endswith("\n"), "a partial line was left behind"
+    header, *body = list(csv.reader(io.StringIO(text)))
+    assert body and all(len(row) == len(header) for row in body)
+    last_tick = int(body[-1][header.index("tick")])
+    assert ticks_before_kill - last_tick <= 40, "more than 1 s of samples lost"
+    assert not (folder / "exit.json").exists()
+    assert json.loads((folder / "metadata.json").read_text())["note"] == "to be killed"
+    assert all(json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines())
+
+
+def test_a_daemon_stopped_by_sigterm_closes_its_run(tmp_path: Path) -> None:
+    with serve(tmp_path / "data") as daemon, LabdClient(daemon.url, token=TOKEN) as lab:
+        run_id = lab.start_run()["id"]
+        deadline = time.monotonic() + 20
+        while lab.status()["recording"]["rows_written"] < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        daemon.process.terminate()
+        # uvicorn re-raises the signal it handled once shut down: -SIGTERM is a clean exit.
+        assert daemon.process.wait(15) in (0, -signal.SIGTERM)
+    end = json.loads((tmp_path / "data" / "runs" / run_id / "exit.json").read_text())
+    assert end["status"] == "daemon shutdown" and end["rows_written"] >= 1
+
+
+def test_an_unknown_run_is_a_404(lab: LabdClient) -> None:
+    with pytest.raises(LabdAPIError) as caught:
+        lab.run("20200101T000000Z-0000")
+    assert caught.value.status_code == 404
+    with pytest.raises(LabdAPIError) as caught:
+        lab.file("../../etc", "passwd")
+    assert caught.value.status_code == 404
+
+
+def test_no_daemon_is_a_connection_error() -> None:
+    with LabdClient(f"http://127.0.0.1:{free_port()}") as nobody, \
+            pytest.raises(LabdConnectionError, match="no labd at"):
+        nobody.status()
+
+
+def test_the_repeatability_example_runs(served: Served, lab: LabdClient) -> None:
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "repeatability.py"), "--url", served.url,
+         "--repeats", "2", "--hold", "2.1"],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "LABD_TOKEN": TOKEN},
+    )
+    # Exit 1 means a deviation above the paper's 0.01 rad: two noisy repeats may do that.
+    assert result.returncode in (0, 1), result.stdout + result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("run ") and "std theta(1 s)" in lines[1]
+    table = [[float(x) for x in line.split()] for line in lines[2:4]]
+    assert [row[0] for row in table] == pytest.approx([math.pi / 6, math.pi / 8], abs=1e-4)
+    assert [row[1] for row in table] == [2, 2]
+    assert all(0 <= std < 0.05 for row in table for std in row[2:])
+    assert lines[4].startswith("paper: below 0.01 rad")
+
+
+# -- without a daemon: the client's translation of replies -----------------------------------
+
+
+def mock_client(status: int, body: object, content_type: str = "application/json") -> LabdClient:
+    def reply(request: httpx.Request) -> httpx.Response:
+        content = body if isinstance(body, bytes) else json.dumps(body).encode()
+        return httpx.Response(status, content=content, headers={"content-type": content_type})
+
+    return LabdClient(transport=httpx.MockTransport(reply), token="t")
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [({"detail": "arm needs IDLE"}, "arm needs IDLE"),
+     ({"detail": {"field": "gains.kv", "message": "must be > 0"}}, "gains.kv: must be > 0"),
+     ({"detail": [{"loc": ["body", "theta_rad"], "msg": "too large"}]}, "theta_rad: too large"),
+     (b"Internal Server Error", "Internal Server Error")],
+)
+def test_error_replies_become_api_errors_with_the_daemons_message(
+    body: object, message: str
+) -> None:
+    with mock_client(409, body) as client, pytest.raises(LabdAPIError) as caught:
+        client.arm()
+    assert caught.value.status_code == 409 and caught.value.message == message
+    assert str(caught.value) == f"409: {message}"
+
+
+def test_the_token_and_client_name_are_sent() -> None:
+    seen: list[httpx.Request] = []
+
+    def reply(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return httpx.Response(200, json={"setpoint": {"theta_rad": 0.5}})
+
+    with LabdClient(token="secret", name="bench-script",
+                    transport=httpx.MockTransport(reply)) as client:
+        client.set_setpoint(0.5, ramp_s=1.0)
+    (request,) = seen
+    assert request.headers["authorization"] == "Bearer secret"
+    assert request.headers["x-labd-client"] == "bench-script"
+    assert json.loads(request.content) == {"theta_rad": 0.5, "ramp_s": 1.0}
+
+
+def test_run_ids_are_escaped_into_one_path_segment() -> None:
+    seen: list[str] = []
+
+    def reply(request: httpx.Request) -> httpx.Response:
+        seen.append(request.url.raw_path.decode())
+        return httpx.Response(404, json={"detail": "no run"})
+
+    with LabdClient(transport=httpx.MockTransport(reply)) as client, \
+            pytest.raises(LabdAPIError):
+        client.file("../x", "a/b")
+    assert seen == ["/api/runs/..%2Fx/files/a%2Fb"]
+
+
+def test_the_client_imports_nothing_below_labd_core() -> None:
+    tree = ast.parse((ROOT / "labd" / "client.py").read_text())
+    modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    modules |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert {m for m in modules if m and m.startswith("labd")} <= {"labd.core"}
