@@ -1,0 +1,105 @@
+// REST calls to the daemon (same origin). Writes carry the bearer token from sessionStorage;
+// a 401 asks for the token once (one dialog, however many writes are waiting), stores it and
+// retries. E-stop goes through `estop()`, which never needs a token and never waits on a dialog.
+
+const TOKEN_KEY = "labd.token";
+
+export class ApiError extends Error {
+  constructor(status, detail) {
+    super(formatDetail(status, detail));
+    this.status = status;
+    this.detail = detail;
+  }
+}
+
+function formatDetail(status, detail) {
+  if (Array.isArray(detail)) {
+    // FastAPI 422: [{loc: ["body", "theta_rad"], msg: "..."}]
+    return detail.map((d) => {
+      const loc = Array.isArray(d.loc) ? d.loc.filter((p) => p !== "body").join(".") : "";
+      return loc ? `${loc}: ${d.msg}` : String(d.msg ?? JSON.stringify(d));
+    }).join("; ");
+  }
+  if (detail && typeof detail === "object") {
+    // labd: {"field": "gains.kv", "message": "..."}
+    const msg = detail.message ?? detail.msg ?? JSON.stringify(detail);
+    return detail.field ? `${detail.field}: ${msg}` : String(msg);
+  }
+  if (typeof detail === "string" && detail) return status === 409 ? detail : `${status}: ${detail}`;
+  return `HTTP ${status}`;
+}
+
+async function parse(resp) {
+  const text = await resp.text();
+  if (!text) return null;
+  try { return JSON.parse(text); } catch { return text; }
+}
+
+let tokenPrompt = null; // the pending dialog, shared by concurrent writes
+
+function askToken() {
+  if (tokenPrompt) return tokenPrompt;
+  const dialog = document.querySelector('[data-testid="token-dialog"]');
+  const input = dialog.querySelector('[data-testid="token-input"]');
+  tokenPrompt = new Promise((resolve) => {
+    input.value = "";
+    dialog.addEventListener("close", () => {
+      tokenPrompt = null;
+      const token = dialog.returnValue === "ok" ? input.value.trim() : "";
+      if (token) sessionStorage.setItem(TOKEN_KEY, token);
+      resolve(token || null);
+    }, { once: true });
+    dialog.returnValue = "";
+    dialog.show(); // not modal: the e-stop button must stay clickable while it is open
+    input.focus();
+  });
+  return tokenPrompt;
+}
+
+function headers(withBody) {
+  const h = { Accept: "application/json" };
+  if (withBody) h["Content-Type"] = "application/json";
+  const token = sessionStorage.getItem(TOKEN_KEY);
+  if (token) h.Authorization = `Bearer ${token}`;
+  return h;
+}
+
+export async function get(path) {
+  const resp = await fetch(path, { headers: { Accept: "application/json" }, cache: "no-store" });
+  const body = await parse(resp);
+  if (!resp.ok) throw new ApiError(resp.status, body?.detail ?? body);
+  return body;
+}
+
+/** A write (PUT/POST) with the token; on 401 ask for it once, then retry once. */
+export async function write(method, path, body) {
+  const init = () => ({
+    method, headers: headers(body !== undefined), cache: "no-store",
+    body: body === undefined ? undefined : JSON.stringify(body),
+  });
+  const forget = (used) => {
+    if (sessionStorage.getItem(TOKEN_KEY) === used) sessionStorage.removeItem(TOKEN_KEY);
+  };
+  let used = sessionStorage.getItem(TOKEN_KEY);
+  let resp = await fetch(path, init());
+  if (resp.status === 401) {
+    forget(used);
+    // Another write may have been given a token meanwhile: use it rather than ask again.
+    const token = sessionStorage.getItem(TOKEN_KEY) || await askToken();
+    if (!token) throw new ApiError(401, "a token is needed for this (cancelled)");
+    used = token;
+    resp = await fetch(path, init());
+    if (resp.status === 401) forget(used);
+  }
+  const data = await parse(resp);
+  if (!resp.ok) throw new ApiError(resp.status, data?.detail ?? data);
+  return data;
+}
+
+/** E-stop: no token, no dialog, no retry logic in the way. */
+export async function estop() {
+  const resp = await fetch("/api/estop", { method: "POST", cache: "no-store", keepalive: true });
+  const data = await parse(resp);
+  if (!resp.ok) throw new ApiError(resp.status, data?.detail ?? data);
+  return data;
+}
