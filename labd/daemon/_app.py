@@ -20,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
 
 from labd import __version__
@@ -120,7 +121,9 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
                     await asyncio.to_thread(stop)  # the 3D view's stop can take seconds
             await rig.stop()
 
-    app = FastAPI(title="labd", version=__version__, lifespan=lifespan,
+    # fastapi-offline serves Swagger UI and ReDoc from the package, not a CDN: the lab's
+    # machine may have no internet, and the dashboard's pages fetch nothing from outside.
+    app = FastAPIOffline(title="labd", version=__version__, lifespan=lifespan,
                   description="Lab-control daemon for pneumatic soft continuum manipulators. "
                   "Writes need `Authorization: Bearer <token>`; e-stop does not.")
 

@@ -150,3 +150,14 @@ async def test_a_run_is_recorded_with_its_events(api) -> None:
     assert '"setpoint"' in events and '"arm"' in events
     assert (await api.get(f"/api/runs/{run_id}/files/../../etc/passwd")).status_code == 404
     assert (await api.get("/api/runs/nope")).status_code == 404
+
+
+async def test_the_api_docs_load_nothing_from_outside(api) -> None:
+    page = (await api.get("/docs")).text
+    assert "swagger-ui" in page.lower()
+    assert "https://" not in page and "http://" not in page
+    for asset in ("swagger-ui-bundle.js", "swagger-ui.css"):
+        start = page.index(asset)
+        url = page[page.rindex('"', 0, start) + 1: page.index('"', start)]
+        assert url.startswith("/"), url
+        assert (await api.get(url)).status_code == 200

@@ -11,9 +11,9 @@ const $ = (testid) => document.querySelector(`[data-testid="${testid}"]`);
 // Gains by the paper's names (docs/api.md), with a one-line meaning each.
 const GAINS = {
   compact: [["kv", "damping injection"], ["kp", "proportional (shaping)"], ["km", "matching gain"],
-    ["alpha", "I&I estimator gain"], ["n", "links in the model", "int"], ["gamma", "estimator leakage"]],
+    ["alpha", "I&I estimator gain"], ["n", "links in the model", "int"], ["gamma", "theta* gain (26)"]],
   energy_shaping: [["kv", "damping injection"], ["kp", "proportional (shaping)"],
-    ["km", "matching gain"], ["alpha", "I&I estimator gain"], ["gamma", "estimator leakage"]],
+    ["km", "matching gain"], ["alpha", "I&I estimator gain"], ["gamma", "theta* gain (26)"]],
   pid: [["Kp", "proportional"], ["Kv", "derivative"], ["Ki", "integral"]],
 };
 const STATES = ["IDLE", "ARMED", "RUNNING", "ESTOP", "FAULT"];
