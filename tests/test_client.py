@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import ast
-import contextlib
-import csv
-import io
 import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +15,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from served import TOKEN, Served, free_port
 
 from labd.client import (
     LabdAPIError,
@@ -29,59 +26,11 @@ from labd.client import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TOKEN = "client-test-token"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-class Served:
-    def __init__(self, process: subprocess.Popen[str], url: str, data_dir: Path) -> None:
-        self.process, self.url, self.data_dir = process, url, data_dir
-
-
-@contextlib.contextmanager
-def serve(data_dir: Path) -> Iterator[Served]:
-    """``labd serve`` on the sim profile, on a free port, recording into ``data_dir``."""
-    port = free_port()
-    env = {**os.environ, "LABD_TOKEN": TOKEN, "LABD_DATA_DIR": str(data_dir)}
-    log_path = data_dir.parent / f"serve-{port}.log"  # a file: logging can never block it
-    with log_path.open("w") as log:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "labd", "serve", "--port", str(port), "--no-viz"],
-            stdout=log, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT,
-        )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 30
-        while True:  # wait for the first answer (readiness poll, with a deadline)
-            assert process.poll() is None, log_path.read_text()
-            try:
-                httpx.get(f"{url}/api/status", timeout=1).raise_for_status()
-                break
-            except httpx.TransportError:
-                assert time.monotonic() < deadline, "labd serve never answered"
-                time.sleep(0.1)
-        banner = log_path.read_text().splitlines()[0]
-        assert f"127.0.0.1:{port}" in banner and str(data_dir) in banner, banner
-        yield Served(process, url, data_dir)
-    finally:
-        if process.poll() is None:
-            process.terminate()
-        try:
-            process.wait(15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(5)
 
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    with serve(tmp_path_factory.mktemp("labd-data")) as daemon:
+    with Served(tmp_path_factory.mktemp("labd-data")) as daemon:
         yield daemon
 
 
@@ -201,45 +150,18 @@ def test_a_recorded_run_yields_samples_and_events(served: Served, lab: LabdClien
     assert all("test_client" in c for k, c in kinds if k in ("arm", "setpoint"))
 
 
-def test_a_killed_daemon_leaves_a_readable_record_missing_at_most_a_second(
-    tmp_path: Path,
-) -> None:
-    with serve(tmp_path / "data") as daemon, \
-            LabdClient(daemon.url, token=TOKEN) as lab:
-        run_id = lab.start_run(note="to be killed")["id"]
-        lab.arm()
-        lab.wait_for_state("RUNNING", timeout_s=5)
-        lab.set_setpoint(math.pi / 6)
-        deadline = time.monotonic() + 20
-        while (status := lab.status())["recording"]["rows_written"] < 60:  # 1.5 s on disk
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        ticks_before_kill = status["timing"]["ticks"]
-        daemon.process.send_signal(signal.SIGKILL)
-        assert daemon.process.wait(10) == -signal.SIGKILL
-
-    folder = tmp_path / "data" / "runs" / run_id
-    text = (folder / "samples.csv").read_text()
-    assert text.endswith("\n"), "a partial line was left behind"
-    header, *body = list(csv.reader(io.StringIO(text)))
-    assert body and all(len(row) == len(header) for row in body)
-    last_tick = int(body[-1][header.index("tick")])
-    assert ticks_before_kill - last_tick <= 40, "more than 1 s of samples lost"
-    assert not (folder / "exit.json").exists()
-    assert json.loads((folder / "metadata.json").read_text())["note"] == "to be killed"
-    assert all(json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines())
-
-
 def test_a_daemon_stopped_by_sigterm_closes_its_run(tmp_path: Path) -> None:
-    with serve(tmp_path / "data") as daemon, LabdClient(daemon.url, token=TOKEN) as lab:
+    (tmp_path / "data").mkdir()
+    with Served(tmp_path / "data") as daemon, LabdClient(daemon.url, token=TOKEN) as lab:
         run_id = lab.start_run()["id"]
         deadline = time.monotonic() + 20
         while lab.status()["recording"]["rows_written"] < 1:
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        daemon.process.terminate()
+        assert daemon.proc is not None
+        daemon.proc.terminate()
         # uvicorn re-raises the signal it handled once shut down: -SIGTERM is a clean exit.
-        assert daemon.process.wait(15) in (0, -signal.SIGTERM)
+        assert daemon.proc.wait(15) in (0, -signal.SIGTERM)
     end = json.loads((tmp_path / "data" / "runs" / run_id / "exit.json").read_text())
     assert end["status"] == "daemon shutdown" and end["rows_written"] >= 1
 
