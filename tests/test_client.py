@@ -259,3 +259,15 @@ def test_the_client_imports_nothing_below_labd_core() -> None:
     modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     modules |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     assert {m for m in modules if m and m.startswith("labd")} <= {"labd.core"}
+
+
+def test_the_readme_client_example_runs(served: Served, lab: LabdClient) -> None:
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Scripts: `labd.client`"):]
+    code = section[section.index("```python") + len("```python"):section.index("```\n", 10)]
+    code = code.replace('"http://127.0.0.1:8000"', repr(served.url)).replace('"..."', repr(TOKEN))
+    namespace: dict[str, object] = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    rows = namespace["rows"]
+    assert isinstance(rows, list) and rows
+    assert abs(rows[-1]["theta"] - math.pi / 2) < 0.05
