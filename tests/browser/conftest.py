@@ -23,7 +23,7 @@ from playwright.sync_api import (
 expect.set_options(timeout=10_000)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # not session: sync Playwright holds an event loop open
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     """A daemon shared by the tests that do not restart it; each test starts from IDLE."""
     root = tmp_path_factory.mktemp("labd")
@@ -42,7 +42,7 @@ def idle_daemon(daemon: Daemon) -> Daemon:
     return daemon
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # not session: sync Playwright holds an event loop open
 def playwright_driver() -> Iterator[Playwright]:
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (scripts/test does)")
@@ -50,7 +50,7 @@ def playwright_driver() -> Iterator[Playwright]:
         yield p
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # not session: sync Playwright holds an event loop open
 def browser(playwright_driver: Playwright) -> Iterator[Browser]:
     """Debian's chromium, headless, in a fresh temporary profile; a context per test."""
     b = playwright_driver.chromium.launch(executable_path=str(CHROMIUM), headless=True,
