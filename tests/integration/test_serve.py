@@ -40,7 +40,8 @@ def test_a_killed_daemon_leaves_a_readable_record_and_restarts_idle(tmp_path) ->
 def test_websocket_telemetry_decimates_and_a_slow_client_never_stalls_the_loop(tmp_path) -> None:
     with Served(tmp_path) as daemon:
         ws_url = daemon.url.replace("http", "ws") + "/ws/telemetry"
-        with connect(ws_url + "?every=4") as fast, connect(ws_url) as slow:
+        with connect(ws_url + "?every=4", close_timeout=1) as fast, \
+                connect(ws_url, close_timeout=1) as slow:
             fast.send("not json at all")  # clients' messages are dropped without harm
             fast.send(b"\x00\xff")
             ticks = [json.loads(fast.recv(timeout=5))["tick"] for _ in range(10)]
