@@ -7,6 +7,7 @@ from labd.core._errors import (
     ProfileError,
     ScenarioError,
 )
+from labd.core._net import is_loopback
 from labd.core._types import Measurement, Reference
 
 __all__ = [
@@ -17,4 +18,5 @@ __all__ = [
     "ProfileError",
     "Reference",
     "ScenarioError",
+    "is_loopback",
 ]

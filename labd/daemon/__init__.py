@@ -1,5 +1,6 @@
 """The daemon: loop, state machine, FastAPI app, WebSocket fan-out, run records, figures."""
 
+from labd.core import is_loopback
 from labd.daemon._app import create_app
 from labd.daemon._figures import EmptyRun, render_run_figures
 from labd.daemon._loop import DEFAULT_CONTROLLER, Daemon, TransitionRefused
@@ -11,7 +12,7 @@ from labd.daemon._recorder import (
     read_events,
     read_samples,
 )
-from labd.daemon._settings import Settings, is_loopback
+from labd.daemon._settings import Settings
 from labd.daemon._snapshot import Snapshot, State
 
 __all__ = [

@@ -29,6 +29,7 @@ from labd.daemon._figures import EmptyRun, render_run_figures
 from labd.daemon._loop import Daemon, TelemetryQueue, TransitionRefused
 from labd.daemon._recorder import RecordingError, RunNotFound, RunRecorder
 from labd.daemon._settings import Settings
+from labd.daemon._snapshot import finite_json
 from labd.model import Disturbance, DisturbanceKind
 from labd.profiles import Profile, load_profile
 from labd.rig import SimRig, build_rig
@@ -261,7 +262,7 @@ def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
     if isinstance(rig, SimRig):
         d = rig.plant.disturbance
         disturbance = {"kind": d.kind, "value": d.value, "mounting": d.mounting}
-    status: dict[str, Any] = _finite({
+    status: dict[str, Any] = finite_json({
         "state": daemon.state.value,
         "simulated": rig.simulated,
         "profile": profile.name,
@@ -286,16 +287,6 @@ def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
         "version": __version__,
     })
     return status
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def _run_json(run: Any) -> Any:
@@ -395,7 +386,11 @@ def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
             folder = Path(recorder.run_dir(run_id)).resolve()
         except (RunNotFound, ValueError) as exc:
             raise HTTPException(404, detail=f"no run {run_id!r}") from exc
-        path = (folder / name).resolve()
-        if folder not in path.parents or not path.is_file():
+        try:
+            path = (folder / name).resolve()
+            found = folder in path.parents and path.is_file()
+        except (OSError, ValueError):  # a name the file system refuses: too long, a NUL byte
+            found = False
+        if not found:
             raise HTTPException(404, detail=f"run {run_id!r} has no file {name!r}")
         return FileResponse(path)

@@ -234,7 +234,11 @@ class Daemon:
         return self.warnings
 
     def _vent_now(self) -> None:
-        self._command = self.rig.vent()
+        try:
+            self._command = self.rig.vent()
+        except Exception:  # never let a failing vent stop the loop: the board's watchdog vents
+            log.exception("venting failed")
+            self._command = VENTED
         self._u = 0.0
 
     def _enter_fault(self, reason: str) -> None:
@@ -301,8 +305,7 @@ class Daemon:
         if self.state is State.RUNNING and problem is None:
             self._control(now, dt)
         elif self.state is not State.RUNNING:
-            self._command = self.rig.vent()
-            self._u = 0.0
+            self._vent_now()
             self._u_terms = {}
         # RUNNING with a sample missing for a tick or two: hold the last command.
         compute_ms = 1e3 * (time.perf_counter() - started)

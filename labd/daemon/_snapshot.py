@@ -54,17 +54,18 @@ class Snapshot:
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict; non-finite numbers become ``None`` (JSON has no NaN)."""
-        message: dict[str, Any] = _finite(asdict(self))
+        message: dict[str, Any] = finite_json(asdict(self))
         return message
 
 
-def _finite(value: Any) -> Any:
+def finite_json(value: Any) -> Any:
+    """``value`` with non-finite floats as ``None`` and enums as their values (JSON-ready)."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: finite_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [finite_json(v) for v in value]
     if isinstance(value, enum.Enum):
         return value.value
     return value

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import ipaddress
 import logging
 import math
 import threading
@@ -38,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 import viser
 
-from labd.core import LabdError
+from labd.core import LabdError, is_loopback
 from labd.model import DISTURBANCE_KINDS, Chain, DisturbanceKind, Vector, quat_from_bending
 from labd.viz._meshes import unit_cylinder, uv_sphere
 from labd.viz._shape import (
@@ -157,7 +156,7 @@ class VizServer:
         self._length_mm = MM_PER_M * length_m
         self._period_s = 1.0 / max_rate_hz
         self._quiet = quiet
-        if not _is_loopback(host):
+        if not is_loopback(host):
             _log.warning("the 3D view binds %s: viser has no authentication", host)
 
         requested = int(port or 0)
@@ -519,13 +518,6 @@ def _rotate_z(point: Vector, phi: float) -> Vector:
     return np.array([c * point[0] - s * point[1], s * point[0] + c * point[1], point[2]])
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 _SOURCE_TEXT: dict[ShapeSource, str] = {
