@@ -1,6 +1,6 @@
 """Render the 3D view in headless chromium to a PNG: ``python tests/viz/screenshot.py OUT.png``.
 
-Not a test: software WebGL (SwiftShader) draws a frame in about half a second on a small box,
+Used by test_screenshot.py: software WebGL (SwiftShader) draws a frame in about half a second,
 so a screenshot takes 20-30 s. It serves a simulated snapshot (the paper's n = 3 chain under
 a -10 N tip force, the ghost at theta_d = pi/2), loads the page in Debian's chromium, closes
 the "software rendering" notice, waits for 30 animation frames and saves the page.
