@@ -4,11 +4,15 @@ import csv
 import itertools
 import json
 import math
+import signal
+import subprocess
 import time
 
 import pytest
-from served import TOKEN, Served
+from served import LABD, TOKEN, Served
 from websockets.sync.client import connect
+
+from labd.profiles import REPOSITORY_PROFILES_DIR
 
 
 def test_a_killed_daemon_leaves_a_readable_record_and_restarts_idle(tmp_path) -> None:
@@ -85,3 +89,25 @@ def test_the_token_is_never_logged(tmp_path) -> None:
     log = daemon.log()
     assert "profile sim" in log  # the log was captured
     assert TOKEN not in log and "guessed-wrong" not in log
+
+
+@pytest.mark.timeout(120)
+def test_serve_drives_the_devices_of_a_separate_labd_emulate(tmp_path) -> None:
+    with subprocess.Popen([str(LABD), "emulate", "--profile", "emulated"], text=True,
+                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL) as emulate:
+        try:
+            assert emulate.stdout is not None
+            ports = json.loads(emulate.stdout.readline())
+            profile = (REPOSITORY_PROFILES_DIR / "emulated.toml").read_text()
+            profile = profile.replace("[board]", f'[board]\nurl = "{ports["board"]}"', 1)
+            profile = profile.replace("[tracker]", f'[tracker]\nurl = "{ports["tracker"]}"', 1)
+            (tmp_path / "external.toml").write_text(profile)
+            with Served(tmp_path, profile=str(tmp_path / "external.toml")) as daemon:
+                daemon.http.put("/api/setpoint", json={"theta_rad": math.pi / 8})
+                daemon.http.post("/api/arm").raise_for_status()
+                daemon.wait(lambda s: s["state"] == "RUNNING"
+                            and abs(s["measurement"]["theta_rad"] - math.pi / 8) < 0.03, 30,
+                            "theta to reach pi/8 through labd emulate's tracker")
+        finally:
+            emulate.send_signal(signal.SIGINT)
+            assert emulate.wait(timeout=15) == 0
