@@ -1,0 +1,48 @@
+"""Fixtures of the fault tests: the emulated bench in the test process, the daemon against it."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # served.py
+
+from faultlab import TOKEN, FaultBench, Lab, PoseGate, TickLog, TrackerClock
+
+from labd.daemon import Settings, create_app
+from labd.emulators import AuroraEmulator, Bench
+from labd.profiles import load_profile
+
+
+@pytest.fixture
+def fault_bench(tmp_path: Path) -> Iterator[FaultBench]:
+    bench = Bench.from_profile(load_profile("emulated"))
+    clock = TrackerClock()
+    gate = PoseGate(bench.pose)
+    # The bench's own tracker, rebuilt with the knobs: a gated pose, a stoppable clock, and a
+    # stable path that survives unplug/replug.
+    bench.tracker = AuroraEmulator(gate, bench.tracker.device.config, clock=clock,
+                                   link_path=tmp_path / "aurora")
+    faults = FaultBench(bench, tmp_path, gate, clock, tmp_path / "aurora", tmp_path / "board")
+    bench.start()
+    faults.point_board_link()
+    try:
+        yield faults
+    finally:
+        bench.stop()
+
+
+@pytest.fixture
+async def lab(fault_bench: FaultBench, tmp_path: Path) -> AsyncIterator[Lab]:
+    settings = Settings(token=TOKEN, data_dir=tmp_path / "data", viz=False)
+    app = create_app(settings, load_profile(fault_bench.profile_path))
+    async with app.router.lifespan_context(app):
+        ticks = TickLog(app.state.daemon.rig.read)
+        app.state.daemon.subscribers.append(ticks)
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://labd") as api:
+            yield Lab(api, app, fault_bench, ticks)
