@@ -50,15 +50,21 @@ def rss_mib(pid: int) -> float:
 
 async def reader(url: str, stop: asyncio.Event, counts: list[int], index: int,
                  slow: bool) -> None:
-    async with websockets.connect(url, max_queue=4) as ws:
+    # The slow client reads twice a second; its own keep-alive pings would time out behind
+    # the frames it leaves unread, so it sends none (the daemon's pings still go to it).
+    options = {"max_queue": 4, "ping_interval": None} if slow else {}
+    async with websockets.connect(url, **options) as ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), timeout=1.0)
                 counts[index] += 1
                 if slow:
-                    await asyncio.sleep(0.5)  # a client that reads twice a second
+                    await asyncio.sleep(0.5)
             except TimeoutError:
                 continue
+            except websockets.ConnectionClosed as closed:
+                print(f"client {index} ({'slow' if slow else 'fast'}) closed: {closed}")
+                return
 
 
 async def main() -> None:

@@ -8,6 +8,7 @@ recorder and the 3D view, so nothing opens a port on import.
 import asyncio
 import contextlib
 import hmac
+import json
 import logging
 import math
 from collections.abc import AsyncIterator
@@ -21,7 +22,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from labd import __version__
 from labd.daemon._controllers import ControllerRejected
@@ -60,6 +61,12 @@ class ControllerUpdate(_Strict):
     kind: Literal["compact", "energy_shaping", "pid"]
     gains: dict[str, Finite] = Field(default_factory=dict)
 
+    @field_validator("gains")
+    @classmethod
+    def _text_names(cls, gains: dict[str, float]) -> dict[str, float]:
+        _require_utf8(gains)  # an unknown gain's name is echoed in the 422
+        return gains
+
 
 class DisturbanceUpdate(_Strict):
     """``PUT /api/sim/disturbance``: onset relative to now [s]."""
@@ -70,11 +77,48 @@ class DisturbanceUpdate(_Strict):
     mounting: Literal["up", "down"] = "up"
 
 
+MAX_METADATA_DEPTH = 32
+
+
+def _depth(value: Any) -> int:
+    """How deep dicts and lists nest in ``value`` (counted without recursion)."""
+    deepest, pending = 0, [(value, 1)]
+    while pending:
+        item, level = pending.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, level)
+            children = item.values() if isinstance(item, dict) else item
+            pending.extend((child, level + 1) for child in children)
+    return deepest
+
+
 class RunStart(_Strict):
-    """``POST /api/runs``."""
+    """``POST /api/runs``; ``metadata`` nests at most ``MAX_METADATA_DEPTH`` levels."""
 
     note: Annotated[str, Field(max_length=2000)] = ""
     metadata: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("metadata")
+    @classmethod
+    def _shallow(cls, metadata: dict[str, Any]) -> dict[str, Any]:
+        # Deeper JSON exhausts the recursion of the run's serialisation (a 500, every time
+        # the run is listed).
+        if _depth(metadata) > MAX_METADATA_DEPTH:
+            raise ValueError(f"nests deeper than {MAX_METADATA_DEPTH} levels")
+        _require_utf8(metadata)
+        return metadata
+
+
+def _require_utf8(value: Any) -> None:
+    r"""Raise ValueError unless ``value``'s JSON is UTF-8: no lone surrogate (``"\ud800"``).
+
+    pydantic refuses one in a ``str`` field but not in a dict's keys or in ``Any``; echoed
+    back, it made the reply fail to encode (a 500, and for run metadata every later listing).
+    """
+    try:
+        json.dumps(value, ensure_ascii=False).encode()
+    except UnicodeEncodeError as exc:
+        raise ValueError("holds a lone surrogate (\\ud800-\\udfff), which is not text") from exc
 
 
 def _client(request: Request | WebSocket) -> str:

@@ -340,7 +340,11 @@ class Daemon:
         if not math.isfinite(out.u):
             self._enter_fault(f"controller: non-finite command u = {out.u}")
             return
-        command = pressures_for_moment(out.u, self.setpoint.phi_rad, self.c, self.limits)
+        try:
+            command = pressures_for_moment(out.u, self.setpoint.phi_rad, self.c, self.limits)
+        except ValueError as exc:  # a finite u so large that the inverse of (1) overflows
+            self._enter_fault(f"pressure map: {exc} (u = {out.u:.3g} N m)")
+            return
         pressures = command.pressures_bar
         if self.max_slew_bar_per_s is not None:
             previous = np.asarray(self._command.pressures_bar)
