@@ -92,7 +92,7 @@ async def main() -> None:
     memory: list[tuple[float, float]] = []
     changes = 0
     try:
-        async with httpx.AsyncClient(base_url=base, headers=headers, timeout=5) as http:
+        async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30) as http:
             for _ in range(300):
                 try:
                     if (await http.get("/api/status")).status_code == 200:

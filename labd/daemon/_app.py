@@ -367,7 +367,18 @@ def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings,
     return stops
 
 
+async def _render_figures(run_dir: Path) -> None:
+    try:
+        await asyncio.to_thread(render_run_figures, run_dir)
+    except EmptyRun:
+        pass
+    except Exception:  # a figure is a convenience: never let it disturb the daemon
+        log.exception("figures of %s failed", run_dir.name)
+
+
 def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
+    figure_tasks: set[asyncio.Task[None]] = set()
+
     def recorder_of(request: Request) -> Any:
         recorder = getattr(request.app.state, "recorder", None)
         if recorder is None:
@@ -403,10 +414,11 @@ def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
         if recorder.current is None:
             raise HTTPException(409, detail="no run is recording")
         run = await asyncio.to_thread(recorder.stop, "stopped")
-        # The paper-style panels, for the dashboard's list of finished runs.
-        with contextlib.suppress(EmptyRun):
-            await asyncio.to_thread(render_run_figures, recorder.run_dir(run.id))
-            run = recorder.get_run(run.id)
+        # The paper-style panels for the dashboard's list of finished runs, drawn in the
+        # background: a long run with many events takes seconds to plot.
+        task = asyncio.create_task(_render_figures(recorder.run_dir(run.id)))
+        figure_tasks.add(task)
+        task.add_done_callback(figure_tasks.discard)
         return _run_json(run)
 
     @app.get("/api/runs", tags=["runs"])

@@ -57,6 +57,7 @@ class SimRig(Rig):
         self._last_s = start_s
         self._started_s = start_s
         self._sample: RigSample | None = None
+        self._diverged: str | None = None
         self._measure(start_s)
 
     @property
@@ -80,10 +81,21 @@ class SimRig(Rig):
         steps = max(1, math.ceil(span / _SUB_STEP_S - 1e-9))
         h = span / steps
         decay = math.exp(-h / self.lag_s) if self.lag_s > 0 else 0.0
-        for _ in range(steps):
-            self._pressures = self._target + (self._pressures - self._target) * decay
-            u = planar_moment(self._pressures, self.c, self.plane)
-            self.plant.step(u, h)
+        try:
+            with np.errstate(all="ignore"):  # divergence is checked below, not warned about
+                for _ in range(steps):
+                    self._pressures = self._target + (self._pressures - self._target) * decay
+                    u = planar_moment(self._pressures, self.c, self.plane)
+                    self.plant.step(u, h)
+            diverged = not (np.all(np.isfinite(self.plant.q)) and np.all(np.isfinite(self.plant.p)))
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            diverged = True
+        if diverged:
+            # A model driven far outside its range (a huge disturbance): numbers, not physics.
+            # Start again from rest, so removing the disturbance and re-arming works.
+            self._diverged = (f"simulated plant diverged under the {self.plant.disturbance.kind}"
+                              " disturbance; reset to rest")
+            self.plant = Plant(self.plant.chain, self.plant.disturbance, max_step_s=2.5e-3)
         self._last_s = now_s
         self._measure(now_s)
 
@@ -93,6 +105,14 @@ class SimRig(Rig):
             received_s=now_s, theta=self.plant.theta + noise, phi=self.plane,
             q=self.plant.q, p=self.plant.p,
         )
+
+    def problem(self) -> str | None:
+        """The plant diverged (until the next arm)."""
+        return self._diverged
+
+    def request_arm(self) -> None:
+        """Arming starts from the plant as it is now."""
+        self._diverged = None
 
     def read(self) -> RigSample | None:
         """The sample taken at the end of the last ``advance``."""

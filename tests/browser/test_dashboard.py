@@ -119,6 +119,24 @@ def test_estop_button(idle_daemon: Daemon, authed: None, page: Page) -> None:
     expect(page.get_by_test_id("estop-reset")).to_be_hidden()
 
 
+def test_a_fault_shows_its_reason_and_clears_on_disarm(idle_daemon: Daemon, authed: None,
+                                                       page: Page) -> None:
+    daemon = idle_daemon
+    open_dashboard(page, daemon)
+    daemon.http.post("/api/arm").raise_for_status()
+    wait_state(daemon, "RUNNING")
+    # A tip moment far beyond the model's range: the simulated plant diverges, the rig says so.
+    daemon.http.put("/api/sim/disturbance",
+                    json={"kind": "tip_moment", "value": 0.1}).raise_for_status()
+    wait_state(daemon, "FAULT", 10.0)
+    expect(page.get_by_test_id("state")).to_have_attribute("data-state", "FAULT")
+    expect(page.get_by_test_id("fault")).to_contain_text("diverged")
+    daemon.http.put("/api/sim/disturbance", json={"kind": "none"}).raise_for_status()
+    page.get_by_test_id("disarm").click()
+    wait_state(daemon, "IDLE")
+    expect(page.get_by_test_id("fault")).to_be_hidden()
+
+
 def test_wrong_token_is_asked_again_and_retried(idle_daemon: Daemon, context: BrowserContext,
                                                 page: Page) -> None:
     context.add_init_script("sessionStorage.setItem('labd.token', 'stale-token');")

@@ -1,10 +1,10 @@
-"""What the fuzz found: a disturbance the API accepts can wreck the simulated plant for good.
+"""What the fuzz found: a disturbance the API accepts could wreck the simulated plant for good.
 
 `PUT /api/sim/disturbance` takes any finite value. A tip moment of 0.1 N m (or a tip force of
 3 N, or gravity of 1e4 m/s^2) drives the simulated arm to non-finite angles within a few ticks;
 the loop faults and vents, as it should, but the plant's state stays NaN: removing the
-disturbance, disarming and arming again faults again, until the daemon restarts. Either a
-fix (refuse such values with 422, or let the plant recover) makes this test pass.
+disturbance, disarming and arming again faulted again, until the daemon restarted. Now the
+simulated rig notices the divergence, faults saying so, and starts again from rest.
 """
 
 import asyncio
@@ -41,11 +41,6 @@ async def settled(api: httpx.AsyncClient, timeout_s: float = 5.0) -> dict[str, A
         await asyncio.sleep(0.02)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="the simulated plant diverges to NaN under a large accepted "
-                          "disturbance and never recovers (found by test_fuzz.py)")
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning",
-                            "ignore:invalid value encountered:RuntimeWarning")
 async def test_a_disturbance_is_refused_or_the_simulation_recovers_once_it_is_removed(
         api) -> None:
     reply = await api.put("/api/sim/disturbance", json={"kind": "tip_moment", "value": 0.1})
@@ -59,3 +54,4 @@ async def test_a_disturbance_is_refused_or_the_simulation_recovers_once_it_is_re
     assert (await api.post("/api/arm")).status_code == 200
     status = await settled(api)
     assert status["state"] == "RUNNING", status["fault"]
+    assert any("diverged" in f["reason"] for f in status["faults"])  # and it said why
