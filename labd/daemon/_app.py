@@ -150,7 +150,7 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
         daemon = Daemon(profile, rig, clock=loop.time)
         app.state.daemon = daemon
         app.state.viz_url = None
-        extras = _start_extras(app, daemon, settings, profile)
+        extras = _start_extras(app, daemon, settings)
         if app.state.viz_url:
             log.info("3D view at %s", app.state.viz_url)
         task = asyncio.create_task(daemon.run(), name="labd-loop")
@@ -283,7 +283,7 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
             reader.cancel()
             daemon.telemetry.remove(client)
 
-    _add_run_routes(app, settings, TokenDep)
+    _add_run_routes(app, TokenDep)
 
     if WEB_DIR.is_dir():
         app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
@@ -338,8 +338,7 @@ def _run_json(run: Any) -> Any:
     return to_json() if callable(to_json) else run
 
 
-def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings,
-                  profile: Profile) -> list[Any]:
+def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings) -> list[Any]:
     """Recorder and 3D view; returns their stop functions."""
     stops: list[Any] = []
     recorder = RunRecorder(settings.data_dir, clock=lambda: daemon.clock() - daemon.started_s)
@@ -376,7 +375,7 @@ async def _render_figures(run_dir: Path) -> None:
         log.exception("figures of %s failed", run_dir.name)
 
 
-def _add_run_routes(app: FastAPI, settings: Settings, token_dep: Any) -> None:
+def _add_run_routes(app: FastAPI, token_dep: Any) -> None:
     figure_tasks: set[asyncio.Task[None]] = set()
 
     def recorder_of(request: Request) -> Any:
