@@ -123,9 +123,9 @@ async def main() -> None:
                 if second % 10 == 0:
                     memory.append((elapsed, rss_mib(proc.pid)))
             status = (await http.get("/api/status")).json()
+            elapsed = time.monotonic() - started
             stop.set()
             await asyncio.gather(*tasks)
-            elapsed = time.monotonic() - started
             await http.post("/api/runs/current/stop")
             round_trips = []
             for _ in range(20):

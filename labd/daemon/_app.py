@@ -11,6 +11,7 @@ import hmac
 import json
 import logging
 import math
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -26,7 +27,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from labd import __version__
 from labd.daemon._controllers import ControllerRejected
-from labd.daemon._figures import EmptyRun, render_run_figures
 from labd.daemon._loop import Daemon, TelemetryQueue, TransitionRefused
 from labd.daemon._recorder import RecordingError, RunNotFound, RunRecorder
 from labd.daemon._settings import Settings
@@ -157,6 +157,11 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
         try:
             yield
         finally:
+            if app.state.figure_tasks:  # let figures being drawn finish, within reason
+                _, late = await asyncio.wait(app.state.figure_tasks, timeout=20)
+                for pending in late:
+                    pending.cancel()
+                await asyncio.gather(*late, return_exceptions=True)
             daemon.stop()
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -283,6 +288,7 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
             reader.cancel()
             daemon.telemetry.remove(client)
 
+    app.state.figure_tasks = set()
     _add_run_routes(app, TokenDep)
 
     if WEB_DIR.is_dir():
@@ -367,16 +373,23 @@ def _start_extras(app: FastAPI, daemon: Daemon, settings: Settings) -> list[Any]
 
 
 async def _render_figures(run_dir: Path) -> None:
+    # `labd plot` in its own process: plotting a long run holds a Python thread for seconds,
+    # and in this process that would stall the loop and the e-stop (the GIL).
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "labd", "plot", str(run_dir),
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
     try:
-        await asyncio.to_thread(render_run_figures, run_dir)
-    except EmptyRun:
-        pass
-    except Exception:  # a figure is a convenience: never let it disturb the daemon
-        log.exception("figures of %s failed", run_dir.name)
+        _, err = await process.communicate()
+    except asyncio.CancelledError:
+        process.kill()
+        await process.wait()
+        raise
+    if process.returncode != 0 and b"no samples" not in err:
+        log.warning("figures of %s failed: %s", run_dir.name, err.decode(errors="replace")[-500:])
 
 
 def _add_run_routes(app: FastAPI, token_dep: Any) -> None:
-    figure_tasks: set[asyncio.Task[None]] = set()
+    figure_tasks: set[asyncio.Task[None]] = app.state.figure_tasks
 
     def recorder_of(request: Request) -> Any:
         recorder = getattr(request.app.state, "recorder", None)
