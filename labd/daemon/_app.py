@@ -7,6 +7,7 @@ recorder and the 3D view, so nothing opens a port on import.
 
 import asyncio
 import contextlib
+import gc
 import hmac
 import json
 import logging
@@ -153,6 +154,10 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
         extras = _start_extras(app, daemon, settings)
         if app.state.viz_url:
             log.info("3D view at %s", app.state.viz_url)
+        # Everything built so far lives as long as the daemon: keep it out of the cyclic
+        # collector's full passes, which otherwise pause the loop for tens of milliseconds.
+        gc.collect()
+        gc.freeze()
         task = asyncio.create_task(daemon.run(), name="labd-loop")
         try:
             yield
