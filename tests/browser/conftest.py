@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from browser_support import CHROMIUM, CHROMIUM_FLAGS, TOKEN, VIEWPORT, Daemon, Requests, free_port
+from browser_support import CHROMIUM, CHROMIUM_FLAGS, TOKEN, VIEWPORT, Daemon, Requests
 from playwright.sync_api import (
     Browser,
     BrowserContext,
@@ -27,7 +27,7 @@ expect.set_options(timeout=10_000)
 def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     """A daemon shared by the tests that do not restart it; each test starts from IDLE."""
     root = tmp_path_factory.mktemp("labd")
-    d = Daemon(port=free_port(), data_dir=root / "data", log_path=root / "labd.log")
+    d = Daemon(root / "data")
     d.start()
     try:
         yield d

@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 
 import pytest
-from browser_support import TOKEN, VIEWPORT, Daemon, Requests, free_port, wait_until
+from browser_support import TOKEN, VIEWPORT, Daemon, Requests, wait_until
 from playwright.sync_api import BrowserContext, Page, expect
 
 pytestmark = pytest.mark.timeout(30)
@@ -293,7 +293,7 @@ def test_no_request_leaves_localhost(idle_daemon: Daemon, page: Page,
 
 
 def test_reconnects_after_daemon_restart(tmp_path: Path, page: Page) -> None:
-    daemon = Daemon(port=free_port(), data_dir=tmp_path / "data", log_path=tmp_path / "labd.log")
+    daemon = Daemon(tmp_path / "data")
     daemon.start()
     try:
         open_dashboard(page, daemon)

@@ -27,22 +27,25 @@ def free_port() -> int:
 class Served:
     """``labd serve --profile PROFILE`` on a free loopback port, with ``LABD_TOKEN`` set."""
 
-    def __init__(self, data_dir: Path, profile: str = "sim", *, viz: bool = False) -> None:
+    def __init__(self, data_dir: Path, profile: str = "sim", *, viz: bool = False,
+                 token: str = TOKEN) -> None:
+        data_dir.mkdir(parents=True, exist_ok=True)
         self.data_dir = data_dir
         self.profile = profile
-        self.port = free_port()
+        self.port = free_port()  # kept across stop() and start(): a restart, same address
         self.viz = viz
+        self.token = token
         self.log_path = data_dir / f"serve-{self.port}.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.http = httpx.Client(base_url=self.url, timeout=5.0,
-                                 headers={"Authorization": f"Bearer {TOKEN}"})
+                                 headers={"Authorization": f"Bearer {token}"})
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout_s: float = 30.0) -> Served:
-        env = dict(os.environ, LABD_TOKEN=TOKEN, LABD_DATA_DIR=str(self.data_dir))
+        env = dict(os.environ, LABD_TOKEN=self.token, LABD_DATA_DIR=str(self.data_dir))
         command = [str(LABD), "serve", "--profile", self.profile, "--port", str(self.port)]
         if not self.viz:
             command.append("--no-viz")
