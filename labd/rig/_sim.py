@@ -19,6 +19,8 @@ from labd.rig._base import VENTED, Actuation, Rig, RigSample, as_triple
 
 #: Sub-step of the regulator lag and zero-order hold inside one loop period [s].
 _SUB_STEP_S = 0.005
+#: A joint bent further than this is a model pushed past its range, not a manipulator [rad].
+_MAX_JOINT_RAD = 2 * math.pi
 #: After a stall the plant catches up at most this much at once [s].
 _MAX_CATCH_UP_S = 0.1
 
@@ -87,7 +89,7 @@ class SimRig(Rig):
                     self._pressures = self._target + (self._pressures - self._target) * decay
                     u = planar_moment(self._pressures, self.c, self.plane)
                     self.plant.step(u, h)
-            diverged = not (np.all(np.isfinite(self.plant.q)) and np.all(np.isfinite(self.plant.p)))
+            diverged = self._out_of_range()
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             diverged = True
         if diverged:
@@ -106,12 +108,19 @@ class SimRig(Rig):
             q=self.plant.q, p=self.plant.p,
         )
 
+    def _out_of_range(self) -> bool:
+        q, p = self.plant.q, self.plant.p
+        finite = bool(np.all(np.isfinite(q)) and np.all(np.isfinite(p)))
+        return not finite or float(np.max(np.abs(q))) > _MAX_JOINT_RAD
+
     def problem(self) -> str | None:
         """The plant diverged (until the next arm)."""
         return self._diverged
 
     def request_arm(self) -> None:
-        """Arming starts from the plant as it is now."""
+        """Arming starts from the plant as it is now, or from rest if it left its range."""
+        if self._out_of_range():
+            self.plant = Plant(self.plant.chain, self.plant.disturbance, max_step_s=2.5e-3)
         self._diverged = None
 
     def read(self) -> RigSample | None:
