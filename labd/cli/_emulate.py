@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
-from types import FrameType
 from typing import Any
 
 from labd.core import ConfigError
-from labd.emulators import Bench
+from labd.emulators import BenchPorts, serve_bench
 from labd.profiles import load_profile
 
 
@@ -31,24 +29,19 @@ def register(subparsers: Any) -> None:
 def _emulate(args: argparse.Namespace) -> int:
     try:
         profile = load_profile(args.profile)
-        bench = Bench.from_profile(profile)
-    except (ConfigError, ValueError) as exc:
+    except ConfigError as exc:
         print(f"labd emulate: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
 
-    def request_stop(signum: int, frame: FrameType | None) -> None:
-        stop.set()
+    def announce(ports: BenchPorts) -> None:
+        print(ports.to_json(), flush=True)
 
-    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with bench:
-            print(bench.ports.to_json(), flush=True)
-            stop.wait()
+        serve_bench(profile, threading.Event(), announce)
+    except ValueError as exc:
+        print(f"labd emulate: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"labd emulate: cannot open the emulated devices: {exc}", file=sys.stderr)
         return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0

@@ -21,6 +21,9 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--no-viz", action="store_true", help="do not start the 3D view")
     serve.add_argument("--viz-port", type=int, default=None,
                        help="3D view port (default LABD_VIZ_PORT or a free one)")
+    serve.add_argument("--no-realtime", action="store_true",
+                       help="leave the loop's thread at normal priority and memory unlocked "
+                       "(by default labd asks for SCHED_FIFO and mlockall, and says if refused)")
     serve.set_defaults(handler=_serve)
 
 
@@ -34,7 +37,8 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         settings = Settings.from_environment(profile=args.profile, host=args.host,
                                              port=args.port, viz=not args.no_viz,
-                                             viz_port=args.viz_port)
+                                             viz_port=args.viz_port,
+                                             realtime=not args.no_realtime)
         profile = load_profile(settings.profile)
     except ConfigError as exc:
         print(f"labd serve: {exc}", file=sys.stderr)
@@ -47,8 +51,10 @@ def _serve(args: argparse.Namespace) -> int:
         # Shown once so the user can paste it into the dashboard; never logged elsewhere.
         print(f"labd serve: no LABD_TOKEN set; this session's token is {settings.token}",
               flush=True)
+    # No permessage-deflate: compressing the same telemetry once per client took a seventh
+    # of the loop's thread with 20 clients, for messages of a few hundred bytes.
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
-                            ws_ping_interval=20.0)
+                            ws_ping_interval=20.0, ws_per_message_deflate=False)
     server = uvicorn.Server(config)
     server.run()
     return 0

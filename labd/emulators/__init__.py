@@ -16,6 +16,7 @@ from labd.emulators._board import (
     FirmwareCounters,
     RegulatorBank,
 )
+from labd.emulators._process import BenchProcess, serve_bench
 
 __all__ = [
     "AuroraDevice",
@@ -23,6 +24,7 @@ __all__ = [
     "AuroraEmulatorConfig",
     "Bench",
     "BenchPorts",
+    "BenchProcess",
     "BenchState",
     "BoardEmulator",
     "BoardFirmware",
@@ -32,4 +34,5 @@ __all__ = [
     "RegulatorBank",
     "SensorPose",
     "sensor_pose_from_bending",
+    "serve_bench",
 ]

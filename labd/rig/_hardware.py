@@ -1,7 +1,8 @@
 """The emulated and the real bench: the Aurora and the mbed board through labd's drivers.
 
-An ``emulated`` profile without port URLs starts the emulated bench in-process (its own
-threads, fed by the simulated plant) and points the real drivers at its ptys; with URLs (a
+An ``emulated`` profile without port URLs starts the emulated bench in a child process (the
+simulated plant and both device emulators, off the daemon's GIL) and points the real drivers
+at its ptys; with URLs (a
 separate ``labd emulate``) or on the ``bench`` tier, the drivers open the named ports. The
 undeflected pose at start-up registers the base frame (the chambers are vented then).
 """
@@ -15,7 +16,7 @@ import math
 
 import numpy as np
 
-from labd.emulators import Bench
+from labd.emulators import BenchProcess
 from labd.hardware import (
     AuroraDriver,
     AuroraSettings,
@@ -45,7 +46,7 @@ class HardwareRig(Rig):
         self.chain = chain
         self.regulators = regulators
         self.simulated = profile.tier == "emulated"
-        self.bench: Bench | None = None
+        self.bench: BenchProcess | None = None
         self.tracker: AuroraDriver | None = None
         self.board: BoardDriver | None = None
         self.base: BaseFrame | None = None
@@ -58,8 +59,8 @@ class HardwareRig(Rig):
         assert board_profile is not None and tracker_profile is not None
         tracker_url, board_url = tracker_profile.url, board_profile.url
         if self.profile.tier == "emulated" and (tracker_url is None or board_url is None):
-            self.bench = Bench.from_profile(self.profile)
-            ports = self.bench.start()
+            self.bench = BenchProcess(self.profile)
+            ports = await self.bench.start()
             tracker_url, board_url = ports.tracker, ports.board
         assert tracker_url is not None and board_url is not None
         self.board = await BoardDriver.open_profile(board_profile, url=board_url)
@@ -88,7 +89,7 @@ class HardwareRig(Rig):
             with contextlib.suppress(Exception):
                 await self.tracker.stop()
         if self.bench is not None:
-            self.bench.stop()
+            await self.bench.stop()
 
     def request_arm(self) -> None:
         """Make the board ready before the first command (on an explicit arm only).

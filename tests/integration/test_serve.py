@@ -4,9 +4,11 @@ import csv
 import itertools
 import json
 import math
+import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from served import LABD, TOKEN, Served
@@ -46,6 +48,9 @@ def test_websocket_telemetry_decimates_and_a_slow_client_never_stalls_the_loop(t
         ws_url = daemon.url.replace("http", "ws") + "/ws/telemetry"
         with connect(ws_url + "?every=4", close_timeout=1) as fast, \
                 connect(ws_url, close_timeout=1) as slow:
+            # Offered by the client, declined by the daemon: compressing each client's copy
+            # of every tick cost the loop's thread more than the rest of the telemetry.
+            assert fast.response.headers.get("Sec-WebSocket-Extensions") is None
             fast.send("not json at all")  # clients' messages are dropped without harm
             fast.send(b"\x00\xff")
             ticks = [json.loads(fast.recv(timeout=5))["tick"] for _ in range(10)]
@@ -79,6 +84,71 @@ def test_emulated_profile_runs_the_real_drivers_end_to_end(tmp_path) -> None:
         daemon.http.post("/api/estop").raise_for_status()
         vented = daemon.status()
         assert vented["state"] == "ESTOP" and max(vented["command"]["voltages_v"]) == 0
+
+
+def children_of(pid: int) -> set[int]:
+    tasks = Path(f"/proc/{pid}/task")
+    return {int(child) for task in tasks.iterdir()
+            for child in (task / "children").read_text().split()}
+
+
+def is_running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1][0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.timeout(120)
+def test_the_emulated_bench_runs_in_its_own_process_and_dies_with_the_daemon(tmp_path) -> None:
+    with Served(tmp_path, profile="emulated") as daemon:
+        assert daemon.proc is not None
+        benches = [pid for pid in children_of(daemon.proc.pid)
+                   if "labd.emulators" in Path(f"/proc/{pid}/cmdline").read_text()]
+        assert len(benches) == 1  # off the daemon's GIL: its own interpreter
+        daemon.kill()  # SIGKILL: the daemon cannot stop it; the closed pipe does
+    deadline = time.monotonic() + 10
+    while is_running(benches[0]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not is_running(benches[0]), "the emulated bench outlived a killed daemon"
+
+
+def scheduling_policies(pid: int) -> dict[int, int]:
+    """Each thread's scheduling policy (field 41 of /proc/PID/task/TID/stat)."""
+    policies = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(") ", 1)[1].split()
+        policies[int(task.name)] = int(fields[38])
+    return policies
+
+
+def locked_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmLck:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmLck in /proc/PID/status")
+
+
+def test_the_loop_thread_runs_real_time_where_allowed_and_says_what_it_got(tmp_path) -> None:
+    with Served(tmp_path) as daemon:
+        assert daemon.proc is not None
+        pid = daemon.proc.pid
+        realtime = daemon.status()["realtime"]
+        policies = scheduling_policies(pid)
+        if realtime["priority"] is not None:
+            # The event loop's thread (the main one) only: threads started later are normal.
+            assert policies[pid] == os.SCHED_FIFO and os.sched_getparam(pid).sched_priority == 40
+            assert all(policy == os.SCHED_OTHER for tid, policy in policies.items() if tid != pid)
+        else:  # refused (no CAP_SYS_NICE): said so, and the daemon runs normally
+            assert any("SCHED_FIFO" in p for p in realtime["problems"])
+            assert set(policies.values()) == {os.SCHED_OTHER}
+        assert (locked_kib(pid) > 0) == realtime["memory_locked"]
+    with Served(tmp_path, extra_args=("--no-realtime",)) as plain:
+        assert plain.proc is not None
+        status = plain.status()
+        assert status["realtime"]["priority"] is None and not status["realtime"]["memory_locked"]
+        assert set(scheduling_policies(plain.proc.pid).values()) == {os.SCHED_OTHER}
+        assert locked_kib(plain.proc.pid) == 0
 
 
 def test_the_token_is_never_logged(tmp_path) -> None:
