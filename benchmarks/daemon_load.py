@@ -145,6 +145,7 @@ async def main() -> None:
     gaps = sum(1 for a, b in itertools.pairwise(ticks_recorded) if b != a + 1)
     events = (folder / "events.jsonl").read_text().splitlines()
     change_events = sum(1 for e in events if json.loads(e)["kind"] in ("setpoint", "controller"))
+    overrun_events = [json.loads(e) for e in events if json.loads(e)["kind"] == "overrun"]
     exit_info = json.loads((folder / "exit.json").read_text())
     timing = status["timing"]
     ticks = timing["ticks"] - ticks0
@@ -164,7 +165,10 @@ async def main() -> None:
     round_trips.sort()
     print(f"e-stop round trip ms: median {statistics.median(round_trips):.2f}, "
           f"p95 {round_trips[int(0.95 * len(round_trips)) - 1]:.2f}, max {round_trips[-1]:.2f}")
-    print(json.dumps({"faults": status["faults"]}))
+    print("overruns in the run record: " + (", ".join(
+        f"t {e['t']:.1f} s: {e['detail']['missed_ticks']} missed ({e['detail']['late_ms']} ms late)"
+        for e in overrun_events) or "none"))
+    print(json.dumps({"realtime": status["realtime"], "faults": status["faults"]}))
 
 
 if __name__ == "__main__":

@@ -419,6 +419,9 @@ class Daemon:
                 missed = math.floor(late / period)
                 self.overruns += missed
                 deadline += missed * period
+                # In the run record: a gap in the samples' times then explains itself.
+                self._event("overrun", {"missed_ticks": missed, "late_ms": round(1e3 * late, 1)},
+                            None)
             try:
                 self.tick(now, deadline)
             except Exception as exc:  # a bug in a tick is a fault, never a dead loop

@@ -1,13 +1,16 @@
 """The loop and its state machine in virtual time: ``tick`` is called with a fake clock."""
 
+import asyncio
 import math
+import time
+from typing import Any
 
 import numpy as np
 import pytest
 
 from labd.control import ControlOutput, PIDController
 from labd.core import Measurement, Reference
-from labd.daemon import DEFAULT_CONTROLLER, Daemon, State, TransitionRefused
+from labd.daemon import DEFAULT_CONTROLLER, Daemon, Snapshot, State, TransitionRefused
 from labd.daemon._controllers import ControllerRejected, build_controller
 from labd.profiles import load_profile
 from labd.rig import RigSample, SimRig, build_rig
@@ -213,3 +216,44 @@ def test_switching_law_while_running_is_bumpless() -> None:
     assert daemon.last is not None
     assert daemon.last.u == pytest.approx(u_before, rel=0.05)
     assert np.isfinite(daemon.last.u)
+
+
+class JumpingClock:
+    """Real time plus an offset a test can jump: a stall of the loop, without waiting it out."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+
+    def __call__(self) -> float:
+        return time.monotonic() + self.offset
+
+
+async def test_a_stalled_loop_counts_its_missed_ticks_records_them_and_does_not_burst() -> None:
+    clock = JumpingClock()
+    profile = load_profile("sim")
+    events: list[tuple[str, dict[str, Any]]] = []
+    daemon = Daemon(profile, build_rig(profile, start_s=clock()), clock=clock,
+                    on_event=lambda kind, detail, client: events.append((kind, detail)))
+    ticks: list[float] = []
+    finished = asyncio.Event()
+
+    class Stall:
+        def publish(self, snapshot: Snapshot) -> None:
+            ticks.append(snapshot.t)
+            if len(ticks) == 5:
+                clock.offset += 0.1  # this tick "took" 100 ms: four periods
+            if len(ticks) == 10:
+                daemon.stop()
+                finished.set()
+
+    daemon.subscribers.append(Stall())
+    loop = asyncio.create_task(daemon.run())
+    await asyncio.wait_for(finished.wait(), 10)
+    await loop
+    overruns = [detail for kind, detail in events if kind == "overrun"]
+    assert daemon.overruns == 3  # the tick due 25 ms later is late by 75 ms and more
+    assert overruns == [{"missed_ticks": 3, "late_ms": pytest.approx(75.0, abs=20.0)}]
+    # Missed cycles are skipped, not run back to back: the ticks after the stall keep time.
+    gaps = np.diff(ticks)
+    assert gaps[4] > 0.1
+    assert np.all(gaps[5:] > 0.5 * PERIOD)
