@@ -10,5 +10,7 @@ RUN python3 -m venv .venv \
  && .venv/bin/python -m pip install --quiet -e .
 EXPOSE 8000
 # Binding beyond loopback needs a token: docker run -e LABD_TOKEN=... -p 8000:8000 labd
+# The loop asks for SCHED_FIFO and locked memory; give it --cap-add SYS_NICE --cap-add IPC_LOCK
+# (without them it runs at normal priority and says so in /api/status).
 # The 3D view binds loopback only (viser has no authentication), so it is off here.
 CMD [".venv/bin/labd", "serve", "--host", "0.0.0.0", "--no-viz"]

@@ -8,9 +8,17 @@ from labd.core._errors import (
     ScenarioError,
 )
 from labd.core._net import is_loopback
+from labd.core._realtime import (
+    LOOP_PRIORITY,
+    lock_memory,
+    normal_thread_priority,
+    raise_thread_priority,
+    unlock_memory,
+)
 from labd.core._types import Measurement, Reference
 
 __all__ = [
+    "LOOP_PRIORITY",
     "ConfigError",
     "LabdError",
     "Measurement",
@@ -19,4 +27,8 @@ __all__ = [
     "Reference",
     "ScenarioError",
     "is_loopback",
+    "lock_memory",
+    "normal_thread_priority",
+    "raise_thread_priority",
+    "unlock_memory",
 ]

@@ -27,6 +27,13 @@ from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from labd import __version__
+from labd.core import (
+    LOOP_PRIORITY,
+    lock_memory,
+    normal_thread_priority,
+    raise_thread_priority,
+    unlock_memory,
+)
 from labd.daemon._controllers import ControllerRejected
 from labd.daemon._loop import Daemon, TelemetryQueue, TransitionRefused
 from labd.daemon._recorder import RecordingError, RunNotFound, RunRecorder
@@ -158,6 +165,8 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
         # collector's full passes, which otherwise pause the loop for tens of milliseconds.
         gc.collect()
         gc.freeze()
+        app.state.realtime = _go_realtime() if settings.realtime else {
+            "priority": None, "memory_locked": False, "problems": ["not asked (--no-realtime)"]}
         task = asyncio.create_task(daemon.run(), name="labd-loop")
         try:
             yield
@@ -175,6 +184,9 @@ def create_app(settings: Settings, profile: Profile | None = None) -> FastAPI:
                 with contextlib.suppress(Exception):
                     await asyncio.to_thread(stop)  # the 3D view's stop can take seconds
             await rig.stop()
+            if settings.realtime:
+                normal_thread_priority()
+                unlock_memory()
 
     # fastapi-offline serves Swagger UI and ReDoc from the package, not a CDN: the lab's
     # machine may have no internet, and the dashboard's pages fetch nothing from outside.
@@ -339,9 +351,20 @@ def _status(daemon: Daemon, profile: Profile, app: FastAPI) -> dict[str, Any]:
         "disturbance": disturbance,
         "recording": _run_json(current) if current is not None else None,
         "viz_url": app.state.viz_url,
+        "realtime": app.state.realtime,
         "version": __version__,
     })
     return status
+
+
+def _go_realtime() -> dict[str, Any]:
+    # The event loop's thread: it runs the ticks (and the requests between them).
+    priority_problem, memory_problem = raise_thread_priority(), lock_memory()
+    problems = [p for p in (priority_problem, memory_problem) if p is not None]
+    for problem in problems:
+        log.warning("real-time: %s", problem)
+    return {"priority": LOOP_PRIORITY if priority_problem is None else None,
+            "memory_locked": memory_problem is None, "problems": problems}
 
 
 def _run_json(run: Any) -> Any:

@@ -16,6 +16,8 @@ class Settings:
 
     ``token`` guards every write but the e-stop; ``token_generated`` says it was made up at
     start (and must be shown to the user once). ``viz_port`` 0 picks a free port.
+    ``realtime``: run the loop's thread under SCHED_FIFO with memory locked, where the
+    process may (``labd serve`` does, unless ``--no-realtime``).
     """
 
     profile: str = "sim"
@@ -27,11 +29,12 @@ class Settings:
     viz_host: str = "127.0.0.1"
     viz_port: int = 0
     viz: bool = True
+    realtime: bool = False
 
     @classmethod
     def from_environment(
         cls, *, profile: str = "sim", host: str = "127.0.0.1", port: int = 8000,
-        viz: bool = True, viz_port: int | None = None,
+        viz: bool = True, viz_port: int | None = None, realtime: bool = False,
     ) -> Settings:
         """Read ``LABD_TOKEN``, ``LABD_DATA_DIR`` and ``LABD_VIZ_PORT``; validate the bind."""
         token = os.environ.get("LABD_TOKEN", "")
@@ -49,4 +52,4 @@ class Settings:
             except ValueError as exc:
                 raise ConfigError("environment", "LABD_VIZ_PORT", f"not a port: {raw!r}") from exc
         return cls(profile=profile, host=host, port=port, token=token, token_generated=generated,
-                   data_dir=data_dir, viz=viz, viz_port=viz_port)
+                   data_dir=data_dir, viz=viz, viz_port=viz_port, realtime=realtime)

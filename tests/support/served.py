@@ -28,13 +28,14 @@ class Served:
     """``labd serve --profile PROFILE`` on a free loopback port, with ``LABD_TOKEN`` set."""
 
     def __init__(self, data_dir: Path, profile: str = "sim", *, viz: bool = False,
-                 token: str = TOKEN) -> None:
+                 token: str = TOKEN, extra_args: tuple[str, ...] = ()) -> None:
         data_dir.mkdir(parents=True, exist_ok=True)
         self.data_dir = data_dir
         self.profile = profile
         self.port = free_port()  # kept across stop() and start(): a restart, same address
         self.viz = viz
         self.token = token
+        self.extra_args = extra_args
         self.log_path = data_dir / f"serve-{self.port}.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.http = httpx.Client(base_url=self.url, timeout=5.0,
@@ -49,6 +50,7 @@ class Served:
         command = [str(LABD), "serve", "--profile", self.profile, "--port", str(self.port)]
         if not self.viz:
             command.append("--no-viz")
+        command += self.extra_args
         with self.log_path.open("ab") as log:
             self.proc = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout_s
