@@ -16,7 +16,7 @@ from collections.abc import Iterator
 import pytest
 from security_support import assert_no_app_failure
 from served import Served
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 from websockets.sync.connection import Connection
 
@@ -107,6 +107,21 @@ def closed_by_server(sock: socket.socket) -> bool:
     return True
 
 
+def close_code(sock: socket.socket) -> int | None:
+    """Read the server's frames (telemetry first) up to its close frame; return its code."""
+    stream = sock.makefile("rb")
+    while True:
+        head = stream.read(2)
+        if len(head) < 2:
+            return None  # closed without a close frame
+        size = head[1] & 0x7F
+        if size >= 126:
+            size = int.from_bytes(stream.read(2 if size == 126 else 8), "big")
+        payload = stream.read(size)
+        if head[0] & 0x0F == 0x8:
+            return int.from_bytes(payload[:2], "big")
+
+
 @pytest.mark.parametrize("message", [
     "not json at all", "{", '{"every": 0, "state": "RUNNING"}', "\x00" * 1000,
     "ünïcödé ☃ \U0001f4a5", b"\x00\xff" * 100, os.urandom(4096), b"",
@@ -136,12 +151,12 @@ def test_a_large_frame_is_ignored_and_an_oversized_one_closes_only_its_connectio
         client.send(b"x" * (1 << 20))  # 1 MiB: below the server's limit, ignored
         first = tick(client)
         assert tick(client) > first
-    with connect(ws_url(daemon), max_size=None) as client:
-        client.send(b"y" * (20 << 20))  # 20 MiB: over uvicorn's 16 MiB limit
-        with pytest.raises(ConnectionClosed):
-            while True:
-                client.recv(timeout=10)
-        assert client.close_code == 1009  # "message too big"
+    with raw_client(daemon) as sock:
+        # A 20 MiB frame (over uvicorn's 16 MiB limit) announced, its first KiB sent: the
+        # daemon refuses it from the header, without waiting for (or buffering) the rest.
+        sock.sendall(bytes([0x82, 0x80 | 127]) + (20 << 20).to_bytes(8, "big")
+                     + os.urandom(4) + os.urandom(1024))
+        assert close_code(sock) == 1009  # "message too big"
     assert_unharmed(daemon, witness)
 
 
