@@ -328,9 +328,7 @@ class BoardEmulator:
         self._wake_r, self._wake_w = os.pipe()
         self._stop.clear()
         self._open_pty()
-        with self._lock:
-            boot_report = self.firmware.boot()
-        self._send(boot_report)
+        self.reboot()  # power on
         self._thread = threading.Thread(target=self._serve, name="labd-board-emulator", daemon=True)
         self._thread.start()
         return self.port
@@ -363,6 +361,16 @@ class BoardEmulator:
         """Make the firmware report an INTERNAL fault (and vent), as a failing DAC would."""
         with self._lock:
             report = self.firmware.trip_internal()
+        self._send(report)
+
+    def reboot(self) -> None:
+        """Restart the MCU (reset, brown-out) with its USB serial port staying up.
+
+        The firmware boots as at power-on (vented, TRIPPED with POWER_ON, default watchdog)
+        and sends its FAULT report, as :meth:`start` does.
+        """
+        with self._lock:
+            report = self.firmware.boot()
         self._send(report)
 
     def set_responding(self, responding: bool) -> None:

@@ -304,12 +304,5 @@ def fault_events(events: list[dict[str, Any]]) -> list[str]:
 
 
 def reboot_board(faults: FaultBench) -> None:
-    """The board's MCU restarts (reset, brown-out); its USB serial port stays up.
-
-    The firmware boots (vented, TRIPPED, POWER_ON, default watchdog) and sends its FAULT report,
-    as ``BoardEmulator.trip_internal`` does for an internal fault, under the emulator's lock.
-    """
-    board = faults.board
-    with board._lock:  # the server thread drives the same firmware
-        report = board.firmware.boot()
-    board.inject(report)
+    """The board's MCU restarts (reset, brown-out); its USB serial port stays up."""
+    faults.board.reboot()
