@@ -12,10 +12,11 @@ from pathlib import Path
 import pytest
 from browser_support import TOKEN, VIEWPORT, Daemon, Requests, wait_until
 from playwright.sync_api import BrowserContext, Page, expect
+from screenshots import screenshot_dir
 
 pytestmark = pytest.mark.timeout(30)
 
-FIGURES = Path(__file__).resolve().parents[2] / "docs" / "figures"
+FIGURES = screenshot_dir()
 
 # Pixels of the theta series (#1f5fbf) on the theta chart's canvas.
 COUNT_THETA_PIXELS = """(canvas) => {
@@ -92,7 +93,6 @@ def test_setpoint_asks_token_once_and_theta_follows(idle_daemon: Daemon, page: P
     wait_samples(page, samples(page) + 40)  # let the chart show the settled response
     height = page.evaluate("document.documentElement.scrollHeight")
     page.set_viewport_size({"width": VIEWPORT["width"], "height": height})
-    FIGURES.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(FIGURES / "dashboard.png"))
 
 

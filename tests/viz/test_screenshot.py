@@ -1,12 +1,12 @@
-"""The 3D view renders in a real browser: the README's screenshot is taken here."""
+"""The 3D view renders in a real browser (the README's screenshot is taken here, when asked)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 from screenshot import main
+from screenshots import screenshot_dir
 
-FIGURE = Path(__file__).resolve().parents[2] / "docs" / "figures" / "viz.png"
+FIGURE = screenshot_dir() / "viz.png"
 
 
 @pytest.mark.timeout(120)  # software WebGL: about half a second a frame
