@@ -19,26 +19,14 @@ import asyncio
 import csv
 import itertools
 import json
-import os
 import signal
-import socket
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import httpx
 import websockets
-
-TOKEN = "bench"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from _serve import TOKEN, start_serve, wait_ready
 
 
 def rss_mib(pid: int) -> float:
@@ -80,25 +68,13 @@ async def main() -> None:
     slow_clients = args.slow_clients if args.slow_clients is not None else (1 if args.soak else 0)
     profile = args.profile or ("emulated" if args.soak else "sim")
     change_gains = args.soak
-    port = free_port()
-    data = Path(tempfile.mkdtemp(prefix="labd-bench-"))
-    env = dict(os.environ, LABD_TOKEN=TOKEN, LABD_DATA_DIR=str(data))
-    labd = Path(sys.executable).with_name("labd")
-    proc = subprocess.Popen([str(labd), "serve", "--profile", profile, "--port", str(port),
-                             "--no-viz"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
+    proc, base, data = start_serve(profile)
     headers = {"Authorization": f"Bearer {TOKEN}"}
     memory: list[tuple[float, float]] = []
     changes = 0
     try:
         async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30) as http:
-            for _ in range(300):
-                try:
-                    if (await http.get("/api/status")).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    await asyncio.sleep(0.1)
+            await wait_ready(http)
             await http.put("/api/setpoint", json={"theta_rad": 0.5236})
             run = (await http.post("/api/runs", json={"note": "benchmark"})).json()
             await http.post("/api/arm")

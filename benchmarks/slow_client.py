@@ -12,23 +12,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import httpx
 import websockets
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from _serve import start_serve, wait_ready
 
 
 async def main() -> None:
@@ -37,21 +26,10 @@ async def main() -> None:
     parser.add_argument("--reads-per-s", type=float, default=2.0)
     parser.add_argument("--every", type=int, default=1)
     args = parser.parse_args()
-    port = free_port()
-    env = dict(os.environ, LABD_TOKEN="bench",
-               LABD_DATA_DIR=tempfile.mkdtemp(prefix="labd-bench-"))
-    labd = Path(sys.executable).with_name("labd")
-    proc = subprocess.Popen([str(labd), "serve", "--port", str(port), "--no-viz"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
+    proc, base, _ = start_serve()
     try:
         async with httpx.AsyncClient(base_url=base, timeout=10) as http:
-            for _ in range(300):
-                try:
-                    if (await http.get("/api/status")).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    await asyncio.sleep(0.1)
+            await wait_ready(http)
             url = base.replace("http", "ws") + f"/ws/telemetry?every={args.every}"
             async with websockets.connect(url, max_queue=4, ping_interval=None) as ws:
                 started, reported = time.monotonic(), -10.0

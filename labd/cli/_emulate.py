@@ -8,7 +8,7 @@ import threading
 from typing import Any
 
 from labd.core import ConfigError
-from labd.emulators import BenchPorts, serve_bench
+from labd.emulators import serve_bench
 from labd.profiles import load_profile
 
 
@@ -32,16 +32,4 @@ def _emulate(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"labd emulate: {exc}", file=sys.stderr)
         return 2
-
-    def announce(ports: BenchPorts) -> None:
-        print(ports.to_json(), flush=True)
-
-    try:
-        serve_bench(profile, threading.Event(), announce)
-    except ValueError as exc:
-        print(f"labd emulate: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"labd emulate: cannot open the emulated devices: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return serve_bench(profile, threading.Event(), "labd emulate")

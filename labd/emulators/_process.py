@@ -28,12 +28,25 @@ START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 
 
-def serve_bench(profile: Profile, stop: threading.Event,
-                announce: Callable[[BenchPorts], None]) -> None:
-    """Run the profile's bench, call ``announce`` with its ports, and serve until ``stop``.
+def serve_bench(profile: Profile, stop: threading.Event, program: str) -> int:
+    """Run the profile's bench, print its ports as one JSON line and serve until ``stop``.
 
-    SIGINT and SIGTERM set ``stop`` while it serves (call from the main thread).
+    SIGINT and SIGTERM set ``stop`` while it serves (call from the main thread). Returns the
+    exit status; problems go to stderr after ``program``.
     """
+    try:
+        _serve(profile, stop, lambda ports: print(ports.to_json(), flush=True))
+    except ValueError as exc:  # no [emulator] or [regulators] table
+        print(f"{program}: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{program}: cannot open the emulated devices: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _serve(profile: Profile, stop: threading.Event,
+           announce: Callable[[BenchPorts], None]) -> None:
     bench = Bench.from_profile(profile)
 
     def request_stop(signum: int, frame: FrameType | None) -> None:
@@ -66,18 +79,7 @@ def child_main() -> int:
 
     threading.Thread(target=wait_for_parent, name="labd-bench-parent", daemon=True).start()
 
-    def announce(ports: BenchPorts) -> None:
-        print(ports.to_json(), flush=True)
-
-    try:
-        serve_bench(profile, stop, announce)
-    except ValueError as exc:  # no [emulator] or [regulators] table
-        print(f"labd emulated bench: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"labd emulated bench: cannot open the emulated devices: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return serve_bench(profile, stop, "labd emulated bench")
 
 
 class BenchProcess:
