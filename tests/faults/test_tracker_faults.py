@@ -36,12 +36,19 @@ async def test_tracker_cable_pulled_mid_run(lab: Lab) -> None:
 
 async def test_sensor_missing_for_one_frame_is_ridden_out(lab: Lab) -> None:
     await lab.run_pressurised()
-    start = len(lab.ticks.snapshots)
-    lab.faults.gate.miss_frames(1)
-    await lab.until(lambda: lab.faults.gate.missed == 1, 1, "the frame to go missing")
-    await lab.until(lambda: len(lab.ticks.snapshots) - start > 40, 3, "a second of ticks")
+    # Frames and ticks are both 40 Hz with their own jitter: when two frames fall between two
+    # ticks, the loop never sees the missing one. Drop one frame at a time until it does.
+    for attempt in range(1, 6):
+        start = len(lab.ticks.snapshots)
+        lab.faults.gate.miss_frames(1)
+        await lab.until(lambda n=attempt: lab.faults.gate.missed == n, 1,
+                        "the frame to go missing")
+        await lab.until(lambda s0=start: len(lab.ticks.snapshots) - s0 > 40, 3,
+                        "a second of ticks")
+        seen_missing = [s for s in lab.ticks.samples[start:] if s is not None and not s.valid]
+        if seen_missing:
+            break
     states = {s.state for s in lab.ticks.snapshots[start:]}
-    seen_missing = [s for s in lab.ticks.samples[start:] if s is not None and not s.valid]
     assert states == {"RUNNING"}
     assert 1 <= len(seen_missing) <= 2 and seen_missing[0].problem == "sensor missing"
     # The command was held over the missing tick, not dropped to 0 V.
