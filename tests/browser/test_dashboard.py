@@ -61,6 +61,16 @@ def test_charts_advance_with_telemetry(idle_daemon: Daemon, page: Page) -> None:
     theta_pixels = page.get_by_test_id("theta-chart").evaluate(COUNT_THETA_PIXELS)
     assert theta_pixels > 50, "the theta trace was not drawn on the canvas"
     expect(page.get_by_test_id("theta-readout")).to_contain_text("θ")
+    # What the loop got from the OS, as the daemon reports it.
+    realtime = idle_daemon.status()["realtime"]
+    readout = page.get_by_test_id("realtime-readout")
+    if realtime["priority"] is not None:
+        expect(readout).to_contain_text(f"SCHED_FIFO {realtime['priority']}")
+    else:
+        expect(readout).to_contain_text("normal priority")
+        expect(readout).to_have_attribute("title", "\n".join(realtime["problems"]))
+    expect(readout).to_contain_text(
+        "memory locked" if realtime["memory_locked"] else "memory not locked")
 
 
 def test_setpoint_asks_token_once_and_theta_follows(idle_daemon: Daemon, page: Page) -> None:

@@ -228,6 +228,15 @@ async function pollStatus() {
     $("timing-readout").textContent = `p50/p99: period err ${q(tm.period_error_ms)}, compute `
       + `${q(tm.compute_ms)}, latency ${q(tm.latency_ms)} · overruns ${tm.overruns ?? "—"} · ticks ${tm.ticks ?? "—"}`;
   }
+  // Whether the loop got real-time scheduling and locked memory; why not, on hover.
+  const rt = st.realtime;
+  if (rt) {
+    const got = [rt.priority ? `SCHED_FIFO ${rt.priority}` : "normal priority",
+                 rt.memory_locked ? "memory locked" : "memory not locked"].join(", ");
+    $("realtime-readout").textContent = `loop: ${got}`;
+    $("realtime-readout").title = (rt.problems ?? []).join("\n");
+    $("realtime-readout").dataset.realtime = rt.priority && rt.memory_locked ? "yes" : "no";
+  }
 
   setViz(st.viz_url ?? null);
 }
