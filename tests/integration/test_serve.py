@@ -5,6 +5,8 @@ import itertools
 import json
 import math
 import os
+import resource
+import shutil
 import signal
 import subprocess
 import time
@@ -149,6 +151,28 @@ def test_the_loop_thread_runs_real_time_where_allowed_and_says_what_it_got(tmp_p
         assert status["realtime"]["priority"] is None and not status["realtime"]["memory_locked"]
         assert set(scheduling_policies(plain.proc.pid).values()) == {os.SCHED_OTHER}
         assert locked_kib(plain.proc.pid) == 0
+
+
+@pytest.mark.skipif(shutil.which("setpriv") is None, reason="needs util-linux's setpriv")
+def test_without_the_privileges_the_daemon_runs_normally_and_says_why(tmp_path) -> None:
+    # As in a container without --cap-add SYS_NICE --cap-add IPC_LOCK (memlock limit finite).
+    drop = "-sys_nice,-ipc_lock"
+    wrapper = ("setpriv", "--bounding-set", drop, "--inh-caps", drop)
+    with Served(tmp_path, wrapper=wrapper) as daemon:
+        assert daemon.proc is not None
+        realtime = daemon.status()["realtime"]
+        if realtime["memory_locked"]:  # an unlimited memlock limit needs no capability
+            assert resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] == resource.RLIM_INFINITY
+        else:
+            assert any("memory not locked" in p for p in realtime["problems"])
+            assert locked_kib(daemon.proc.pid) == 0
+        assert realtime["priority"] is None
+        assert any("SCHED_FIFO refused" in p for p in realtime["problems"])
+        assert set(scheduling_policies(daemon.proc.pid).values()) == {os.SCHED_OTHER}
+        daemon.http.post("/api/arm").raise_for_status()
+        daemon.wait(lambda s: s["state"] == "RUNNING" and s["timing"]["ticks"] > 40, 10,
+                    "running at normal priority")
+    assert "real-time: SCHED_FIFO refused" in daemon.log()
 
 
 def test_the_token_is_never_logged(tmp_path) -> None:

@@ -28,7 +28,8 @@ class Served:
     """``labd serve --profile PROFILE`` on a free loopback port, with ``LABD_TOKEN`` set."""
 
     def __init__(self, data_dir: Path, profile: str = "sim", *, viz: bool = False,
-                 token: str = TOKEN, extra_args: tuple[str, ...] = ()) -> None:
+                 token: str = TOKEN, extra_args: tuple[str, ...] = (),
+                 wrapper: tuple[str, ...] = ()) -> None:
         data_dir.mkdir(parents=True, exist_ok=True)
         self.data_dir = data_dir
         self.profile = profile
@@ -36,6 +37,7 @@ class Served:
         self.viz = viz
         self.token = token
         self.extra_args = extra_args
+        self.wrapper = wrapper  # a command that runs labd, e.g. setpriv dropping capabilities
         self.log_path = data_dir / f"serve-{self.port}.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.http = httpx.Client(base_url=self.url, timeout=5.0,
@@ -47,7 +49,8 @@ class Served:
 
     def start(self, timeout_s: float = 30.0) -> Served:
         env = dict(os.environ, LABD_TOKEN=self.token, LABD_DATA_DIR=str(self.data_dir))
-        command = [str(LABD), "serve", "--profile", self.profile, "--port", str(self.port)]
+        command = [*self.wrapper, str(LABD), "serve", "--profile", self.profile,
+                   "--port", str(self.port)]
         if not self.viz:
             command.append("--no-viz")
         command += self.extra_args
