@@ -441,10 +441,10 @@ class BoardEmulator:
                 answer = bool(data) and self._responding
                 reply = self.firmware.receive(data) if answer else self.firmware.poll()
                 tripped = self.firmware.counters.watchdog_trips > trips_before
+            if tripped:  # before the report goes out: whoever reads the report sees the flag
+                self.watchdog_tripped.set()
             if reply:
                 self._send(reply)
-            if tripped:
-                self.watchdog_tripped.set()
 
     def _send(self, data: bytes) -> None:
         # A host that is not reading fills the pty: the board drops what does not fit, as a

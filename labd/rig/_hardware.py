@@ -2,9 +2,9 @@
 
 An ``emulated`` profile without port URLs starts the emulated bench in a child process (the
 simulated plant and both device emulators, off the daemon's GIL) and points the real drivers
-at its ptys; with URLs (a
-separate ``labd emulate``) or on the ``bench`` tier, the drivers open the named ports. The
-undeflected pose at start-up registers the base frame (the chambers are vented then).
+at its ptys; with URLs (a separate ``labd emulate``) or on the ``bench`` tier, the drivers
+open the named ports. The undeflected pose at start-up registers the base frame (the chambers
+are vented then).
 """
 
 from __future__ import annotations
