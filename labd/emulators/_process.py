@@ -89,11 +89,6 @@ class BenchProcess:
         self.profile = profile
         self._process: asyncio.subprocess.Process | None = None
 
-    @property
-    def pid(self) -> int | None:
-        """The child's process id while it runs."""
-        return self._process.pid if self._process is not None else None
-
     async def start(self) -> BenchPorts:
         """Start the child and wait for its ports; raises ``RuntimeError`` if it fails."""
         if self._process is not None:

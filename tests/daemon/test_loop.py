@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from clocks import VirtualClock
 
 from labd.control import ControlOutput, PIDController
 from labd.core import Measurement, Reference
@@ -18,29 +19,21 @@ from labd.rig import RigSample, SimRig, build_rig
 PERIOD = 0.025
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def make(rig_factory=None) -> tuple[Daemon, SimRig, Clock]:
-    clock = Clock()
+def make(rig_factory=None) -> tuple[Daemon, SimRig, VirtualClock]:
+    clock = VirtualClock()
     profile = load_profile("sim")
     rig = build_rig(profile, start_s=clock.now) if rig_factory is None else rig_factory(profile)
     assert isinstance(rig, SimRig)
     return Daemon(profile, rig, clock=clock), rig, clock
 
 
-def run_for(daemon: Daemon, clock: Clock, seconds: float) -> None:
+def run_for(daemon: Daemon, clock: VirtualClock, seconds: float) -> None:
     for _ in range(round(seconds / PERIOD)):
         clock.now += PERIOD
         daemon.tick(clock.now, clock.now)
 
 
-def running(daemon: Daemon, clock: Clock) -> None:
+def running(daemon: Daemon, clock: VirtualClock) -> None:
     daemon.arm("test")
     run_for(daemon, clock, PERIOD)
     assert daemon.state is State.RUNNING

@@ -7,19 +7,13 @@ from __future__ import annotations
 
 from typing import cast
 
+from clocks import VirtualClock
+
 from labd.daemon import Daemon, State
 from labd.profiles import load_profile
 from labd.rig import VENTED, Actuation, SimRig, build_rig
 
 PERIOD = 0.025
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 class UnventableRig(SimRig):
@@ -34,7 +28,7 @@ class UnventableRig(SimRig):
 
 
 def test_a_failing_vent_leaves_the_loop_ticking_and_the_estop_latching() -> None:
-    clock = Clock()
+    clock = VirtualClock()
     profile = load_profile("sim")
     rig = build_rig(profile, start_s=clock.now)
     assert isinstance(rig, SimRig)
