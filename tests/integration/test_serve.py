@@ -153,7 +153,9 @@ def test_the_loop_thread_runs_real_time_where_allowed_and_says_what_it_got(tmp_p
         assert locked_kib(plain.proc.pid) == 0
 
 
-@pytest.mark.skipif(shutil.which("setpriv") is None, reason="needs util-linux's setpriv")
+@pytest.mark.skipif(shutil.which("setpriv") is None or os.geteuid() != 0,
+                    reason="drops root's capabilities with util-linux's setpriv (not root: the "
+                    "daemon has none to drop, and the test above takes its refused branch)")
 def test_without_the_privileges_the_daemon_runs_normally_and_says_why(tmp_path) -> None:
     # As in a container without --cap-add SYS_NICE --cap-add IPC_LOCK (memlock limit finite).
     drop = "-sys_nice,-ipc_lock"
