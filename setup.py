@@ -13,6 +13,7 @@ DATA_FOLDERS = {
     "labd._data.web": "web",
     "labd._data.hardware_profiles": "hardware_profiles",
     "labd._data.scenarios.paper": "scenarios/paper",
+    "labd._data.scenarios.experiments": "scenarios/experiments",
 }
 
 setup(
@@ -23,6 +24,7 @@ setup(
         "labd._data.web": ["**/*"],  # every file of the dashboard, new modules too
         "labd._data.hardware_profiles": ["*.toml"],
         "labd._data.scenarios.paper": ["*.toml"],
+        "labd._data.scenarios.experiments": ["*.toml"],
     },
     include_package_data=False,
 )

@@ -1,4 +1,4 @@
-"""``labd simulate`` and ``labd reproduce``: offline runs of scenario files."""
+"""``labd simulate`` and ``labd reproduce``: offline runs of scenario and experiment files."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import ConfigError
+from labd.experiments import experiments_dir, format_experiment_table, reproduce_experiments
 from labd.scenarios import (
     format_table,
     load_scenario,
@@ -28,11 +29,18 @@ def register(subparsers: Any) -> None:
     simulate.add_argument("--out", type=Path, required=True, help="output folder")
     simulate.set_defaults(handler=_simulate)
     again = subparsers.add_parser(
-        "reproduce", help="run one scenario per panel of the paper's simulation figures"
+        "reproduce", help="run one scenario per panel of the paper's simulation figures "
+        "(--experiments: its Section 4.2 experiments on the sim bench)"
     )
     again.add_argument("--out", type=Path, default=None, help="also write each run's outputs")
+    again.add_argument("--experiments", action="store_true",
+                       help="the paper's experiments (Figs. 8-12, C2, C3) through the daemon's "
+                       f"loop on the sim profile (files in {experiments_dir()})")
+    again.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                       help="with --experiments: only these experiments (and their references)")
     again.add_argument("--scenarios", type=Path, default=None,
-                       help=f"scenario folder (default {paper_scenarios_dir()})")
+                       help=f"scenario folder (default {paper_scenarios_dir()}; with "
+                       "--experiments, the experiment folder)")
     again.add_argument("--workers", type=int, default=2, help="parallel simulations")
     again.set_defaults(handler=_reproduce)
 
@@ -63,6 +71,11 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         print(f"labd reproduce: --out {args.out} is a file; name a folder", file=sys.stderr)
         return 2
+    if args.experiments:
+        return _reproduce_experiments(args)
+    if args.only is not None:
+        print("labd reproduce: --only needs --experiments", file=sys.stderr)
+        return 2
     try:
         rows = reproduce(args.scenarios, args.out, workers=args.workers)
     except (ConfigError, FileNotFoundError) as exc:
@@ -73,4 +86,23 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(f"{name}: diverged {note}; its claims count as failures")
     failed = [r for r in rows if not r.agrees]
     print(f"\n{len(rows) - len(failed)} of {len(rows)} reported quantities agree with the paper")
+    return 1 if failed else 0
+
+
+def _reproduce_experiments(args: argparse.Namespace) -> int:
+    try:
+        rows = reproduce_experiments(args.scenarios, args.out, workers=args.workers,
+                                     only=args.only)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"labd reproduce: {exc}", file=sys.stderr)
+        return 2
+    print(format_experiment_table(rows))
+    failed = [r for r in rows if not r.ok]
+    known = [r for r in rows if r.known and r.ok]
+    print(f"\n{sum(r.agrees and not r.known for r in rows)} of {len(rows)} reported quantities "
+          f"agree with the paper; {len(known)} known disagreement(s), explained in README")
+    for row in rows:
+        if row.known:
+            print(f"{row.experiment}: {row.quantity}: {row.known}"
+                  + ("; it now agrees: the note is stale" if row.agrees else ""))
     return 1 if failed else 0

@@ -13,10 +13,11 @@ from typing import Literal
 
 __all__ = ["SHIPPED_DATA", "shipped_data_dir"]
 
-ShippedData = Literal["web", "hardware_profiles", "scenarios/paper"]
+ShippedData = Literal["web", "hardware_profiles", "scenarios/paper", "scenarios/experiments"]
 
 #: Each shipped folder: its place in the repository (and, under ``labd/_data``, in a wheel).
-SHIPPED_DATA: tuple[ShippedData, ...] = ("web", "hardware_profiles", "scenarios/paper")
+SHIPPED_DATA: tuple[ShippedData, ...] = (
+    "web", "hardware_profiles", "scenarios/paper", "scenarios/experiments")
 
 
 def shipped_data_dir(name: ShippedData) -> Path:

@@ -5,7 +5,8 @@ manipulator's straight axis ``y``; bending happens in the ``x``-``y`` plane. ``q
 rotation of link ``i`` relative to link ``i-1``; the absolute angle of link ``k`` is
 ``phi[k] = sum(q[:k+1])``; the tip rotation is ``theta = sum(q)``. Link ``k`` points along
 ``(sin phi_k, cos phi_k)``. A point mass ``m_k`` sits at the mid-point of each moving link;
-rotational inertia of the links is neglected (as in Appendix A).
+rotational inertia of the links is neglected (as in Appendix A). An optional point mass at the
+tip (a load the experiments attach, Section 4.2) adds its inertia and weight.
 
 All quantities are SI as the paper gives them; arrays are ``float64``, shape ``(n,)`` or ``(n, n)``.
 """
@@ -53,6 +54,7 @@ class Chain:
         stiffness: joint stiffness ``k`` [N m/rad], identical for every joint (Assumption 2).
         damping: joint damping ``D0`` [N m s/rad], ``D = D0 I`` (Assumption 2).
         stub_length: fixed base stub ``l0`` [m] before joint 1 (its mass sits on the base).
+        tip_mass: a point mass [kg] at the tip (end of link n), e.g. an attached load.
     """
 
     lengths: Vector
@@ -60,6 +62,7 @@ class Chain:
     stiffness: float
     damping: float
     stub_length: float = 0.0
+    tip_mass: float = 0.0
     # Derived once: a[k, i] lever of link i for mass k, and c_ij = sum_k m_k a[k,i] a[k,j].
     lever: Matrix = field(init=False, repr=False, compare=False)
     coupling: Matrix = field(init=False, repr=False, compare=False)
@@ -77,9 +80,13 @@ class Chain:
             raise ValueError(f"stiffness must be positive, got {self.stiffness}")
         if not (self.damping >= 0 and np.isfinite(self.damping)):
             raise ValueError(f"damping must be non-negative, got {self.damping}")
+        if not (self.tip_mass >= 0 and np.isfinite(self.tip_mass)):
+            raise ValueError(f"tip mass must be non-negative, got {self.tip_mass}")
         n = lengths.size
         lever = np.tril(np.broadcast_to(lengths, (n, n)), k=-1) + np.diag(lengths / 2)
-        coupling = np.einsum("k,ki,kj->ij", masses, lever, lever)
+        # The tip mass's lever on joint i is the whole of link i: a[tip, i] = l_i.
+        coupling = (np.einsum("k,ki,kj->ij", masses, lever, lever)
+                    + self.tip_mass * np.outer(lengths, lengths))
         object.__setattr__(self, "lengths", lengths)
         object.__setattr__(self, "masses", masses)
         object.__setattr__(self, "lever", lever)
@@ -90,6 +97,12 @@ class Chain:
     def n(self) -> int:
         """Number of joints (degrees of freedom)."""
         return int(self.lengths.size)
+
+    @property
+    def gravity_arm(self) -> Vector:
+        """``sum_k m_k a[k, j]`` per link j, the tip mass included [kg m]: weight's lever."""
+        result: Vector = self.masses @ self.lever + self.tip_mass * self.lengths
+        return result
 
     @property
     def total_length(self) -> float:
@@ -142,7 +155,13 @@ class Chain:
             stiffness=self.stiffness if stiffness is None else stiffness,
             damping=self.damping if damping is None else damping,
             stub_length=self.stub_length,
+            tip_mass=self.tip_mass,
         )
+
+    def with_tip_mass(self, tip_mass: float) -> Chain:
+        """A copy carrying a point mass [kg] at the tip (0: none)."""
+        return Chain(lengths=self.lengths, masses=self.masses, stiffness=self.stiffness,
+                     damping=self.damping, stub_length=self.stub_length, tip_mass=tip_mass)
 
 
 def absolute_angles(q: Vector) -> Vector:

@@ -41,8 +41,9 @@ def gravity_direction(chain: Chain, q: Vector) -> Vector:
     ``V_g = g sum_k m_k x_k`` with ``x_k`` the height of mass k, so
     ``f_i = sum_{j>=i} (sum_{k>=j} m_k a[k,j]) cos(phi_j)``. With ``d0 = +g`` gravity pulls
     against the bending direction ("up" mounting); ``d0 = -g`` pulls along it ("down").
+    A tip mass on the chain adds its weight.
     """
-    moment_arm = chain.masses @ chain.lever  # sum_k m_k a[k, j]
+    moment_arm = chain.gravity_arm  # sum_k m_k a[k, j]
     T = chain.lower_ones
     result: Vector = T.T @ (moment_arm * np.cos(T @ q))
     return result

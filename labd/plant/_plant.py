@@ -24,7 +24,7 @@ _KERNEL_DISTURBANCES = {
 def chain_arrays(chain: Chain) -> tuple[Matrix, Vector, Vector]:
     """``(c_ij, l_i, sum_k m_k a_ki)``: the chain as the kernel reads it."""
     return (np.ascontiguousarray(chain.coupling), np.ascontiguousarray(chain.lengths),
-            np.ascontiguousarray(chain.masses @ chain.lever))
+            np.ascontiguousarray(chain.gravity_arm))
 
 IntegratorName = Literal["ros2", "rodas3", "rk23", "radau"]
 INTEGRATORS: tuple[str, ...] = ("ros2", "rodas3", "rk23", "radau")

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from labd.hardware import RegulatorCalibration
-from labd.model import Chain, Disturbance, Vector, planar_moment
+from labd.model import Chain, Disturbance, Vector, mass_matrix, planar_moment
 from labd.plant import Plant
 from labd.rig._base import VENTED, Actuation, Rig, RigSample, as_triple
 
@@ -23,10 +23,12 @@ _MAX_JOINT_RAD = 2 * math.pi
 _MAX_CATCH_UP_S = 0.1
 
 
-def _plant(chain: Chain, disturbance: Disturbance | None) -> Plant:
+def _plant(chain: Chain, disturbance: Disturbance | None, *, q0: Vector | None = None,
+           p0: Vector | None = None, t0: float = 0.0) -> Plant:
     # rtol 1e-3: theta within about 2e-6 rad of a tight solve, a thousandth of the tracker's
     # noise, at a fifth of the cost of rtol 1e-6 (the tip link's light mode is resolved).
-    return Plant(chain, disturbance, integrator="rodas3", max_step_s=0.05, rtol=1e-3, atol=1e-5)
+    return Plant(chain, disturbance, q0=q0, p0=p0, t0=t0, integrator="rodas3", max_step_s=0.05,
+                 rtol=1e-3, atol=1e-5)
 
 
 class SimRig(Rig):
@@ -78,6 +80,25 @@ class SimRig(Rig):
     def set_disturbance(self, disturbance: Disturbance) -> None:
         """Attach or remove a disturbance; its onset is in plant time."""
         self.plant.set_disturbance(disturbance)
+
+    @property
+    def tip_mass_kg(self) -> float:
+        """The point mass the plant carries at its tip [kg] (0: none)."""
+        return self.plant.chain.tip_mass
+
+    def set_tip_mass(self, mass_kg: float) -> None:
+        """Attach (or, with 0, remove) a point mass at the tip, from the plant's present state.
+
+        The mass adds inertia at once; its weight acts through a ``gravity`` disturbance
+        (``set_disturbance``), which then weighs the links and the tip mass together. The
+        joint rates are kept: a mass attached by hand moves with the tip as it is let go.
+        """
+        if not (math.isfinite(mass_kg) and mass_kg >= 0):
+            raise ValueError(f"a tip mass must be finite and >= 0 kg, got {mass_kg}")
+        old = self.plant
+        chain = old.chain.with_tip_mass(mass_kg)
+        momentum = mass_matrix(chain, old.q) @ old.qdot
+        self.plant = _plant(chain, old.disturbance, q0=old.q, p0=momentum, t0=old.t)
 
     def advance(self, now_s: float) -> None:
         """Step the plant from the last call to ``now_s`` with the pressures held per sub-step."""

@@ -247,7 +247,7 @@ def _parameters(scenarios: list[Scenario]) -> tuple[_Parameters, list[Disturbanc
     par = _Parameters(
         coupling=np.stack([c.coupling for c in chains]),
         lengths=np.stack([c.lengths for c in chains]),
-        moment_arm=np.stack([c.masses @ c.lever for c in chains]),
+        moment_arm=np.stack([c.gravity_arm for c in chains]),
         k=np.array([c.stiffness for c in chains]),
         damping=np.array([c.damping for c in chains]),
         d0=np.array([d.d0 for d in disturbances]),
