@@ -1,5 +1,8 @@
-"""PNG figures in the paper's Section 4.2 layout: (a) tip rotation, (b) the loading, (c) input,
-(d) the estimate (law (29)'s xi, or the PID's integral term); every run of a panel overlaid."""
+"""PNG figures in the paper's Section 4.2 layout, every run of a panel overlaid.
+
+(a) tip rotation, (b) the loading, (c) input, (d) the estimate (law (29)'s xi, or the PID's
+integral term).
+"""
 
 from __future__ import annotations
 

@@ -62,7 +62,8 @@ def test_pid_gains_get_warnings_from_the_linearised_loop() -> None:
     assert daemon.set_controller("pid", PID) == []
     (huge,) = daemon.set_controller("pid", {"Kp": 1e300, "Kv": 0.0, "Ki": 0.0})
     assert huge.startswith("closed loop unstable")
-    (small,) = daemon.set_controller("pid", {"Kp": 5e-3, "Kv": 0.0, "Ki": 0.0})
+    # Margin 1.48 on the sim profile (10 ms regulators; 5e-3 was marginal behind 50 ms ones).
+    (small,) = daemon.set_controller("pid", {"Kp": 2e-3, "Kv": 0.0, "Ki": 0.0})
     assert small.startswith("small gain margin")
     assert daemon.warnings == [small]
 
