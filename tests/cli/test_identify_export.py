@@ -3,12 +3,19 @@
 The identification's open-loop runs (statics and steps) are recorded by the daemon; the sim
 profile's own moment_per_bar_n_m and damping are what it must find. The export of those runs
 is read back with the ``mcap`` library.
+
+The shipped sim profile has the paper's 10 ms regulators (issue 17). Behind them the
+prototype's own time constant (D0 / k = 7.5 ms) is far below the 40 Hz tracker's 25 ms, and
+no step response sampled at 40 Hz holds the damping (identify finds 2e-6 instead of 3e-5
+N m s/rad). The test runs the same profile behind 50 ms regulators, where the damping shows.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import tomllib
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -20,15 +27,20 @@ from mcap.reader import make_reader
 from served import TOKEN, Served
 
 from labd.client import FIGURE, LabdClient
-from labd.profiles import load_profile
+from labd.profiles import parse_profile, resolve_profile
 
 pytestmark = pytest.mark.timeout(300)
-SIM = load_profile("sim")
+SIM_TEXT = resolve_profile("sim").read_text(encoding="utf-8")
+SLOW_REGULATORS = re.sub(r"(?m)^regulator_lag_s = .*$", "regulator_lag_s = 0.05", SIM_TEXT)
+SIM = parse_profile(tomllib.loads(SLOW_REGULATORS), "sim_slow_regulators.toml")
 
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    with Served(tmp_path_factory.mktemp("identify-data")) as daemon:
+    folder = tmp_path_factory.mktemp("identify-profile")
+    (folder / "sim.toml").write_text(SLOW_REGULATORS, encoding="utf-8")  # still "sim"
+    with Served(tmp_path_factory.mktemp("identify-data"),
+                profile=str(folder / "sim.toml")) as daemon:
         yield daemon
 
 
