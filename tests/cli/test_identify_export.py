@@ -15,9 +15,9 @@ from __future__ import annotations
 import json
 import os
 import re
-import tomllib
 import subprocess
 import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
