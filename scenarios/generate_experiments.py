@@ -128,7 +128,9 @@ def main() -> None:
            claim("rise_time_s", "faster than (29)", reference="fig10_compact_alpha20",
                  at_most=0.8),
            claim("overshoot_pct", "overshoots (29)", reference="fig10_compact_alpha20",
-                 compare="difference", at_least=3.0)], extra=sag)
+                 compare="difference", at_least=3.0),
+           claim("late_swing_rad", "and oscillates", reference="fig10_compact_alpha20",
+                 at_least=2.0)], extra=sag)
     write("fig10_pid_ki20", "Fig. 10", "3 g from the start, PID, Ki = 20",
           mass3_start + pid(20) + "\n" + protocol([PI_6], 20.0),
           [claim("overshoot_pct", "oscillations grow with Ki", reference="fig10_pid_ki10",

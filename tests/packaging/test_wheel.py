@@ -41,6 +41,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert "labd/_data/web/index.html" in names and "labd/_data/web/js/app.js" in names
     assert "labd/_data/hardware_profiles/sim.toml" in names
     assert "labd/_data/scenarios/paper/fig3b_pid_ki20.toml" in names
+    assert "labd/_data/scenarios/experiments/fig10_pid_ki20.toml" in names
 
     venv = base / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
@@ -68,12 +69,14 @@ import json, labd
 from labd.core import shipped_data_dir
 from labd.profiles import available_profiles, load_profile
 from labd.scenarios import load_scenario, paper_scenarios_dir
+from labd.experiments import experiments_dir, load_experiment
 print(json.dumps({
     "labd": labd.__file__,
     "web": sorted(p.name for p in shipped_data_dir("web").iterdir()),
     "profiles": available_profiles(),
     "sim_moment": load_profile("sim").actuation.moment_per_bar_n_m,
     "scenarios": sorted(load_scenario(p).figure for p in paper_scenarios_dir().glob("*.toml")),
+    "experiments": sorted(load_experiment(p).figure for p in experiments_dir().glob("*.toml")),
 }))
 """
     result = subprocess.run([str(installed / "python"), "-c", probe], cwd=tmp_path,
@@ -88,6 +91,7 @@ print(json.dumps({
     assert found["sim_moment"] > 0
     assert len(found["scenarios"]) == len(list((ROOT / "scenarios" / "paper").glob("*.toml")))
     assert "Fig. 3b" in found["scenarios"]
+    assert "Fig. 10" in found["experiments"]
 
 
 def test_the_installed_daemon_serves_the_dashboard(installed: Path, tmp_path: Path) -> None:
