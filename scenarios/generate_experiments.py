@@ -44,7 +44,10 @@ def mounting(gravity: str = "against_bending", g: float = 9.81, why: str = "") -
 
 
 def load(mass_g: float, attach: str) -> str:
-    return f'[load]\ntip_mass_kg = {mass_g / 1e3!r}\nattach = "{attach}"\n'
+    text = f'[load]\ntip_mass_kg = {mass_g / 1e3!r}\nattach = "{attach}"\n'
+    if attach == "at_setpoint":  # "attached manually ... this operation requires a few seconds"
+        text += "attach_over_s = 2.0   # by hand: its weight goes on over a few seconds\n"
+    return text
 
 
 def protocol(setpoints: list[float], step_s: float, phi: float = 0.0, repeats: int = 1,

@@ -56,6 +56,9 @@ class LoadSection(_Strict):
     attach: Literal["never", "start", "at_setpoint"] = "never"
     #: ``at_setpoint``: this long after theta (measured) first reaches the setpoint [s].
     delay_s: NonNegative = 0.0
+    #: ``at_setpoint``: the mass goes on over this long (a hand lets its weight go), its
+    #: inertia and weight growing linearly; 0: at once [s].
+    attach_over_s: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = 0.0
 
     @model_validator(mode="after")
     def _mass_if_attached(self) -> LoadSection:

@@ -138,12 +138,15 @@ def _step(daemon: Daemon, rig: SimRig, clock: VirtualClock, experiment: Experime
         true_theta = float(np.sum(snapshot.q)) if snapshot.q is not None else math.nan
         estimate = snapshot.estimate if snapshot.estimate is not None else math.nan
         rows[i] = (t, snapshot.theta, true_theta, snapshot.u_applied, estimate)
-        if load.attach == "at_setpoint" and attached_s is None:
+        if load.attach == "at_setpoint":
             if reached_s is None and snapshot.theta >= theta_d:
                 reached_s = t
-            if reached_s is not None and t >= reached_s + load.delay_s:
-                rig.set_tip_mass(load.tip_mass_kg)
+            if attached_s is None and reached_s is not None and t >= reached_s + load.delay_s:
                 attached_s = t
+            if attached_s is not None and rig.tip_mass_kg < load.tip_mass_kg:
+                share = (1.0 if load.attach_over_s <= 0 else
+                         min(1.0, (t - attached_s + daemon.period_s) / load.attach_over_s))
+                rig.set_tip_mass(share * load.tip_mass_kg)
         if daemon.state is not State.RUNNING and daemon.state is not State.ARMED:
             rows = rows[: i + 1]
             break
