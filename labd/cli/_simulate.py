@@ -8,8 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from labd.core import ConfigError
-from labd.experiments import experiments_dir, format_experiment_table, reproduce_experiments
+from labd.core import ConfigError, shipped_data_dir
 from labd.scenarios import (
     format_table,
     load_scenario,
@@ -33,9 +32,10 @@ def register(subparsers: Any) -> None:
         "(--experiments: its Section 4.2 experiments on the sim bench)"
     )
     again.add_argument("--out", type=Path, default=None, help="also write each run's outputs")
+    experiments = shipped_data_dir("scenarios/experiments")
     again.add_argument("--experiments", action="store_true",
                        help="the paper's experiments (Figs. 8-12, C2, C3) through the daemon's "
-                       f"loop on the sim profile (files in {experiments_dir()})")
+                       f"loop on the sim profile (files in {experiments})")
     again.add_argument("--only", nargs="+", default=None, metavar="NAME",
                        help="with --experiments: only these experiments (and their references)")
     again.add_argument("--scenarios", type=Path, default=None,
@@ -90,6 +90,9 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _reproduce_experiments(args: argparse.Namespace) -> int:
+    # Here, not at the top: every labd command would otherwise load the daemon's loop.
+    from labd.experiments import format_experiment_table, reproduce_experiments
+
     try:
         rows = reproduce_experiments(args.scenarios, args.out, workers=args.workers,
                                      only=args.only)
