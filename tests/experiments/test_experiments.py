@@ -106,6 +106,10 @@ def test_the_experiment_runs_through_the_state_machine() -> None:
     experiment = load_experiment(experiments_dir() / "fig11_compact_alpha10.toml")
     result = run_experiment(experiment, "fig11_compact_alpha10")
     step = result.steps[0]
-    # Vented until armed: the first tick after arming starts from zero pressure.
-    assert step.u[0] < 0.5e-3 and step.attached_s is not None and step.attached_s > 0
+    # Vented until armed: the step starts from the rest pose, sagging under the links' weight,
+    # with the bumpless law's first small input; the mass goes on once theta_d is reached.
+    assert step.theta_true[0] < 0 and 0 < step.u[0] < 0.5e-3
+    assert step.attached_s is not None and step.attached_s > 0
+    reached = step.t[np.nonzero(step.theta >= step.theta_d)[0][0]]
+    assert step.attached_s == pytest.approx(reached)
     assert step.t.size == round(experiment.protocol.step_s / 0.025)
