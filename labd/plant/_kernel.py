@@ -356,7 +356,6 @@ def _hermite(
         out[r] = h00 * y0[r] + h10 * h * f0[r] + h01 * y1[r] + h11 * h * f1[r]
 
 
-@_compiled
 def integrate(
     coupling: Matrix, lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector,
     y0: Vector, grid: Vector, rtol: float, atol: Vector, max_step: float,
@@ -371,12 +370,30 @@ def integrate(
     the run stopped with ``status`` at ``t_status``. Steps are free (samples come from a cubic
     Hermite interpolant) except that they land on the disturbance onset and the end.
     """
+    # The arrays are made here, not returned by the compiled code: numba boxes a returned
+    # array by calling Python (``_numba_unpickle``), and a Ctrl-C that arrived while the
+    # kernel ran (it holds no GIL, so Python handles the signal only then) raises inside that
+    # call, which numba turns into a SystemError. Scalars box in C, so the KeyboardInterrupt
+    # is raised here, after the call, as itself.
+    Y = np.full((grid.size, y0.size), np.nan)
+    R = np.full((grid.size, TERMS_SIZE), np.nan)
+    stats = _integrate_into(Y, R, coupling, lengths, arm, ipar, fpar, y0, grid, rtol, atol,
+                            max_step, joint_limit, theta_limit, theta_grace, max_steps, h0)
+    return (Y, R, *stats)
+
+
+@_compiled
+def _integrate_into(
+    Y: Matrix, R: Matrix,
+    coupling: Matrix, lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector,
+    y0: Vector, grid: Vector, rtol: float, atol: Vector, max_step: float,
+    joint_limit: float, theta_limit: float, theta_grace: float, max_steps: int, h0: float,
+) -> tuple[int, int, float, int, int, int, float]:
+    """``integrate`` writing its samples into ``Y`` and ``R`` (NaN-filled, one row a sample)."""
     n = ipar[I_N]
     size = y0.size
     samples = grid.size
     t_end = grid[samples - 1]
-    Y = np.full((samples, size), np.nan)
-    R = np.full((samples, TERMS_SIZE), np.nan)
     has_disturbance = ipar[I_DISTURBANCE] != DISTURBANCE_NONE
     onset = fpar[F_ONSET]
     S = np.zeros((SCRATCH_ROWS, n))
@@ -505,7 +522,7 @@ def integrate(
             if h_step < 1e-13 * max(1.0, abs(t)):
                 status, t_status = STATUS_STEP_SIZE, t
                 break
-    return Y, R, reached, status, t_status, evaluations, accepted, rejected, h
+    return reached, status, t_status, evaluations, accepted, rejected, h
 
 
 #: The first step of a fresh run [s].
