@@ -43,6 +43,17 @@ def register(subparsers: Any) -> None:
 
 def _sweep(args: argparse.Namespace) -> int:
     try:
+        return _run(args)
+    except KeyboardInterrupt:  # landing after the variants, as the tables or the map are written
+        print(_INTERRUPTED, file=sys.stderr)
+        return 130
+
+
+_INTERRUPTED = "labd sweep: interrupted; the finished rows are kept, --resume continues"
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
         if not args.sets:
             raise ConfigError("--set", "", "give at least one --set KEY=V1,V2,...")
         if args.workers is not None and args.workers < 1:
@@ -71,7 +82,6 @@ def _sweep(args: argparse.Namespace) -> int:
     print(f"labd sweep: {report.finished} of {report.total} variants ran ({diverged} diverged, "
           f"{report.errors} errors) -> {args.out}", file=sys.stderr)
     if report.interrupted:
-        print("labd sweep: interrupted; the finished rows are kept, --resume continues",
-              file=sys.stderr)
+        print(_INTERRUPTED, file=sys.stderr)
         return 130
     return 0 if report.finished == report.total else 1

@@ -282,13 +282,12 @@ def integrate_pid_batch(
     sh = _Shapes(n)
     N = 2 * n + 1
     duration, period = scenarios[0].duration_s, scenarios[0].sample_period_s
-    count = round(duration / period)
-    grid = (np.arange(count + 1) * period).astype(np.float64)
     onset = np.array([d.onset_s if d.kind != "none" else 0.0 for d in disturbances])
+    grids, sizes = _sample_grids(duration, period, disturbances)
     y = np.zeros((B, N))
     t = np.zeros(B)
     h = np.full(B, 1e-4)
-    samples = np.full((B, count + 1, N), np.nan)
+    samples = np.full((B, grids.shape[1], N), np.nan)
     samples[:, 0] = y
     next_sample = np.ones(B, dtype=np.intp)
     steps, rejected = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64)
@@ -335,8 +334,8 @@ def integrate_pid_batch(
             on_next = (t_new >= onset[ok] - 1e-12).astype(np.float64)
             after = _rates(sh, par.take(local), y_acc, on_next, slopes=True)
             switched = on_next != on[accept]
-            _record(samples, next_sample, grid, ok, ta[accept], t_new, ya[accept], y_acc,
-                    history)
+            _record(samples, next_sample, grids, sizes, ok, ta[accept], t_new, ya[accept],
+                    y_acc, history)
             if switched.any():  # the onset: a new transient, and a kink not to interpolate over
                 history.forget(ok[switched])
                 factor[np.nonzero(accept)[0][switched]] = 1e-4 / ha[accept][switched]
@@ -357,9 +356,27 @@ def integrate_pid_batch(
     outcomes: list[BatchOutcome] = []
     for first in range(0, B, 64):  # the samples' u and theta_dot, 64 variants at a time
         chunk = np.arange(first, min(first + 64, B))
-        outcomes += _trajectories(sh, par_all, chunk, grid, samples, onset, disturbances,
-                                  wall / B, steps, rejected, diverged_at)
+        outcomes += _trajectories(sh, par_all, chunk, grids, sizes, samples, wall / B, steps,
+                                  rejected, diverged_at)
     return outcomes
+
+
+def _sample_grids(duration: float, period: float, disturbances: list[Disturbance]
+                  ) -> tuple[Array, npt.NDArray[np.intp]]:
+    """Each variant's sample times, as the scenario runner's: the period's grid plus the
+    onset of a mid-run disturbance that falls between two samples (rows padded with inf)."""
+    count = round(duration / period)
+    base = np.arange(count + 1) * period
+    times = []
+    for d in disturbances:
+        extra = (d.kind != "none" and 0.0 < d.onset_s < duration
+                 and not np.isclose(base, d.onset_s, rtol=1e-9, atol=0.0).any())
+        times.append(np.sort(np.append(base, d.onset_s)) if extra else base)
+    sizes = np.array([t.size for t in times], dtype=np.intp)
+    grids = np.full((len(times), int(sizes.max())), np.inf)
+    for row, t in enumerate(times):
+        grids[row, : t.size] = t
+    return grids, sizes
 
 
 class _History:
@@ -399,17 +416,18 @@ def _lagrange(nodes: Array, values: Array, s: Array) -> Array:
 
 
 def _record(
-    samples: Array, next_sample: npt.NDArray[np.intp], grid: Array, rows: npt.NDArray[np.intp],
-    t0: Array, t1: Array, y0: Array, y1: Array, history: _History,
+    samples: Array, next_sample: npt.NDArray[np.intp], grids: Array,
+    sizes: npt.NDArray[np.intp], rows: npt.NDArray[np.intp], t0: Array, t1: Array, y0: Array,
+    y1: Array, history: _History,
 ) -> None:
     """Fill the grid samples inside each accepted step: a cubic through the last 4 points."""
-    last = grid.size - 1
+    last = sizes[rows] - 1
     while True:
         index = np.minimum(next_sample[rows], last)
-        due = (next_sample[rows] <= last) & (grid[index] <= t1 + 1e-12)
+        due = (next_sample[rows] <= last) & (grids[rows, index] <= t1 + 1e-12)
         if not due.any():
             break
-        r, s = rows[due], grid[index[due]]
+        r, s = rows[due], grids[rows[due], index[due]]
         count = history.count[r]
         value = np.empty((r.size, y0.shape[1]))
         for known in (0, 1, 2):  # previous points available: linear, quadratic, cubic
@@ -428,11 +446,11 @@ def _record(
 
 
 def _trajectories(
-    sh: _Shapes, par_all: _Parameters, chunk: npt.NDArray[np.intp], grid: Array,
-    samples: Array, onset: Array, disturbances: list[Disturbance], wall_s: float,
+    sh: _Shapes, par_all: _Parameters, chunk: npt.NDArray[np.intp], grids: Array,
+    sizes: npt.NDArray[np.intp], samples: Array, wall_s: float,
     steps: npt.NDArray[np.int64], rejected: npt.NDArray[np.int64], diverged_at: Array,
 ) -> list[BatchOutcome]:
-    n, S = sh.n, grid.size
+    n, S = sh.n, grids.shape[1]
     states = samples[chunk].reshape(chunk.size * S, -1)
     rep = par_all.take(np.repeat(chunk, S))
     with np.errstate(invalid="ignore"):  # diverged variants' samples stop being finite
@@ -451,12 +469,9 @@ def _trajectories(
         proportional = par_all.Kp[b] * (par_all.theta_d[b] - theta)
         derivative = -par_all.Kv[b] * theta_dot[row]
         integral = integral_all[row]
-        # As the scenario runner does: the sample at a mid-run onset is not recorded twice.
-        keep = np.ones(S, dtype=bool)
-        if disturbances[b].kind != "none":
-            keep = ~np.isclose(grid, onset[b]) | (grid == 0.0)
+        keep = slice(0, int(sizes[b]))
         outcomes.append(BatchOutcome(Trajectory(
-            t=grid[keep], theta=theta[keep], theta_dot=theta_dot[row][keep], u=u[row][keep],
+            t=grids[b, keep].copy(), theta=theta[keep], theta_dot=theta_dot[row][keep], u=u[row][keep],
             estimate=integral[keep], q=q[keep].copy(),
             terms={"proportional": proportional[keep], "derivative": derivative[keep],
                    "integral": integral[keep]},

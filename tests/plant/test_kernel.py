@@ -1,6 +1,10 @@
 """The compiled closed loop (labd.plant.kernel) against the Python laws it mirrors."""
 
 import math
+import os
+import signal
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -106,3 +110,35 @@ def test_a_law_the_kernel_does_not_know_is_left_to_the_python_path() -> None:
     chain = Chain.paper(3, length=0.1, mass=1.5, stiffness=5.0, damping=0.01)
     problem = kernel_parameters(chain, Disturbance(), Custom(Kp=1, Kv=1, Ki=1), Reference(1.0))
     assert problem is None
+
+
+def test_ctrl_c_during_a_compiled_run_reaches_the_caller_as_a_keyboard_interrupt() -> None:
+    """The kernel runs without the GIL, so Python handles a SIGINT only as the call returns.
+
+    It used to be handled inside numba's boxing of the returned arrays and came back as a
+    SystemError, which a caller catching errors (a sweep's variant) took for a failed run.
+    """
+    from labd.scenarios import load_scenario, paper_scenarios_dir, run_scenario
+
+    scenario = load_scenario(paper_scenarios_dir() / "fig2a_es_alpha10.toml")
+    scenario = scenario.model_copy(update={"duration_s": 200.0})  # ~0.1 s, nearly all compiled
+    run_scenario(scenario)  # loaded, so the next runs hand the GIL over only in the kernel
+    running = threading.Event()
+
+    def interrupt() -> None:
+        running.wait(60)  # returns once the main thread lets go of the GIL: inside the kernel
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt, daemon=True).start()
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(10.0)  # no forced hand-over while Python code runs
+    runs = 0
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            while runs < 100:
+                running.set()
+                run_scenario(scenario)
+                runs += 1
+    finally:
+        sys.setswitchinterval(switch_interval)
+    assert runs < 100

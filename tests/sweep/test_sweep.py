@@ -98,6 +98,7 @@ def test_batched_pid_matches_the_per_variant_reference() -> None:
         {"controller": {"Ki": 20.0, "Kv": 0.05}},
         {"controller": {"Ki": 5.0, "u_min": 0.0}},  # saturates: anti-windup engaged
         {"disturbance": {"onset_s": 0.75, "value": -2.0}},  # a load attached mid-run
+        {"disturbance": {"onset_s": 1.2345, "value": -2.0}},  # between two samples
     ]
     variants = []
     for change in changes:
@@ -110,13 +111,11 @@ def test_batched_pid_matches_the_per_variant_reference() -> None:
         trajectory = outcome.trajectory
         assert trajectory is not None
         ref = reference.trajectory
-        # The reference also keeps the sample at a disturbance's onset (issue 12); the batch
-        # samples the 10 ms grid only, every one of whose times the reference has.
-        assert np.all(np.isin(np.round(trajectory.t, 9), np.round(ref.t, 9)))
-        ref_theta = np.interp(trajectory.t, ref.t, ref.theta)
-        ref_u = np.interp(trajectory.t, ref.t, ref.u)
-        assert np.max(np.abs(trajectory.theta - ref_theta)) < 5e-5
-        assert np.max(np.abs(trajectory.u - ref_u)) < 1e-2
+        # The same samples as the reference, the one at an onset between two included.
+        assert trajectory.t.size == ref.t.size
+        assert np.max(np.abs(trajectory.t - ref.t)) < 1e-12
+        assert np.max(np.abs(trajectory.theta - ref.theta)) < 5e-5
+        assert np.max(np.abs(trajectory.u - ref.u)) < 1e-2
         theta_d = scenario.setpoint.theta
         peak = (trajectory.theta.max() - theta_d) / theta_d * 100
         assert abs(max(peak, 0) - reference.summary["overshoot_pct"]) < 0.01
@@ -178,15 +177,14 @@ def test_resume_skips_what_finished_and_refuses_another_sweep(tmp_path, capsys) 
     assert "different sweep" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(strict=False, reason="known race, issue 15 left open: with the compiled "
-                   "solver the six variants finish in about a second, and a SIGINT landing in "
-                   "a running variant turns it into an error row (exit 1) instead of an "
-                   "interruption (exit 130)")
 def test_ctrl_c_keeps_finished_rows_and_resume_finishes_the_rest(tmp_path) -> None:
     out = tmp_path / "sweep"
     command = [sys.executable, "-m", "labd", "sweep", str(FIG2_ES),
-               "--set", "controller.alpha=5,10,15,20,25,30", "--set", "duration_s=20",
+               "--set", "controller.alpha=5,10,15,20", "--set", "duration_s=600",
                "--workers", "1", "--out", str(out)]
+    # 600 s runs take about 0.25 s each in the compiled solver: the sweep is still inside one
+    # when the signal lands (Python handles it only once the compiled call returns, the case
+    # that used to come back as an error row).
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
     try:
         journal = out / "rows.jsonl"
@@ -199,14 +197,14 @@ def test_ctrl_c_keeps_finished_rows_and_resume_finishes_the_rest(tmp_path) -> No
     assert process.returncode == 130, err
     assert "interrupted" in err
     kept = read_csv(out / "results.csv")
-    assert 1 <= len(kept) < 6 and all(r["status"] == "ok" for r in kept)
+    assert 1 <= len(kept) < 4 and all(r["status"] == "ok" for r in kept)
     finished = subprocess.run([*command, "--resume"], capture_output=True, text=True,
                               timeout=120)
     assert finished.returncode == 0, finished.stderr
     rows = read_csv(out / "results.csv")
-    assert [r["controller.alpha"] for r in rows] == ["5", "10", "15", "20", "25", "30"]
+    assert [r["controller.alpha"] for r in rows] == ["5", "10", "15", "20"]
     lines = (out / "rows.jsonl").read_text().splitlines()
-    assert len(lines) == 6  # the kept rows were not run again
+    assert len(lines) == 4  # the kept rows were not run again
 
 
 # --- Dask ---------------------------------------------------------------------------------
