@@ -1,7 +1,13 @@
 """Scenarios: closed-loop simulations of the paper's experiments, their files and reports."""
 
 from labd.scenarios._closed_loop import SolverName, Trajectory, simulate
-from labd.scenarios._files import ControllerSection, PaperClaim, Scenario, load_scenario
+from labd.scenarios._files import (
+    ControllerSection,
+    PaperClaim,
+    Scenario,
+    load_scenario,
+    validate_scenario,
+)
 from labd.scenarios._metrics import curvature_deviation, overshoot_pct, settling_time_s, summarise
 from labd.scenarios._reproduce import (
     ReproductionRow,
@@ -29,5 +35,6 @@ __all__ = [
     "settling_time_s",
     "simulate",
     "summarise",
+    "validate_scenario",
     "write_outputs",
 ]

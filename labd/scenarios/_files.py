@@ -232,6 +232,15 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(path, "", "no such file") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(path, "", f"not valid TOML: {exc}") from exc
+    return validate_scenario(raw, path)
+
+
+def validate_scenario(raw: dict[str, Any], path: str | Path) -> Scenario:
+    """A parsed scenario file's contents, validated as ``load_scenario`` does.
+
+    ``path`` names the file in errors; a sweep validates its variants this way.
+    """
+    path = Path(path)
     try:
         scenario = Scenario.model_validate(raw)
         refusal = _refusal(scenario)

@@ -16,7 +16,7 @@ from labd.sweep._runner import (
     plan_chunks,
     run_sweep,
 )
-from labd.sweep._spec import SweepSpec, SweptKey, Variant, apply_overrides, parse_set, to_toml
+from labd.sweep._spec import SweepSpec, SweptKey, Variant, apply_overrides, parse_set
 from labd.sweep._work import Engine, paper_verdict, run_chunk
 
 __all__ = [
@@ -39,6 +39,5 @@ __all__ = [
     "plan_chunks",
     "run_chunk",
     "run_sweep",
-    "to_toml",
     "write_map",
 ]

@@ -363,8 +363,10 @@ def integrate_pid_batch(
 
 def _sample_grids(duration: float, period: float, disturbances: list[Disturbance]
                   ) -> tuple[Array, npt.NDArray[np.intp]]:
-    """Each variant's sample times, as the scenario runner's: the period's grid plus the
-    onset of a mid-run disturbance that falls between two samples (rows padded with inf)."""
+    """Each variant's sample times (rows padded with inf) and how many it has.
+
+    As the scenario runner's: the period's grid, plus a mid-run onset between two samples.
+    """
     count = round(duration / period)
     base = np.arange(count + 1) * period
     times = []
@@ -471,7 +473,8 @@ def _trajectories(
         integral = integral_all[row]
         keep = slice(0, int(sizes[b]))
         outcomes.append(BatchOutcome(Trajectory(
-            t=grids[b, keep].copy(), theta=theta[keep], theta_dot=theta_dot[row][keep], u=u[row][keep],
+            t=grids[b, keep].copy(), theta=theta[keep], theta_dot=theta_dot[row][keep],
+            u=u[row][keep],
             estimate=integral[keep], q=q[keep].copy(),
             terms={"proportional": proportional[keep], "derivative": derivative[keep],
                    "integral": integral[keep]},

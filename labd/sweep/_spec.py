@@ -2,9 +2,9 @@
 
 Overrides go into the parsed TOML before validation, so any dotted key the scenario schema
 has can be swept, and a misspelt key is refused by the same validation that refuses it in a
-file (``controller.alhpa: unknown key``). Each variant is validated through
-``load_scenario`` itself (written as TOML into a scratch folder), so the sweep accepts
-exactly what ``labd simulate`` accepts.
+file (``controller.alhpa: unknown key``). Each variant is validated by the function
+``load_scenario`` validates a file's contents with, so the sweep accepts exactly what
+``labd simulate`` accepts.
 """
 
 from __future__ import annotations
@@ -12,10 +12,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import itertools
-import json
 import math
 import re
-import tempfile
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from labd.core import ConfigError, ScenarioError
-from labd.scenarios import Scenario, load_scenario
+from labd.scenarios import Scenario, load_scenario, validate_scenario
 
 Value = bool | int | float | str
 
@@ -114,55 +112,6 @@ def apply_overrides(raw: dict[str, Any], overrides: dict[str, Value]) -> dict[st
     return result
 
 
-def to_toml(raw: dict[str, Any]) -> str:
-    """TOML text for a parsed scenario (tables, arrays of tables, scalars, scalar arrays)."""
-    lines: list[str] = []
-    _write_table(raw, [], lines)
-    return "\n".join(lines) + "\n"
-
-
-def _format_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
-
-
-def _format_scalar(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_format_scalar(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} as TOML")
-
-
-def _write_table(table: dict[str, Any], path: list[str], lines: list[str]) -> None:
-    nested = []
-    for key, value in table.items():
-        if isinstance(value, dict) or (
-            isinstance(value, list) and value and all(isinstance(v, dict) for v in value)
-        ):
-            nested.append((key, value))
-        else:
-            lines.append(f"{_format_key(key)} = {_format_scalar(value)}")
-    for key, value in nested:
-        name = ".".join(_format_key(p) for p in [*path, key])
-        if isinstance(value, dict):
-            lines.append(f"\n[{name}]")
-            _write_table(value, [*path, key], lines)
-        else:
-            for item in value:
-                lines.append(f"\n[[{name}]]")
-                _write_table(item, [*path, key], lines)
-
-
 class SweepSpec:
     """A base scenario file and what to vary in it."""
 
@@ -222,21 +171,11 @@ class SweepSpec:
     def variants(self) -> list[Variant]:
         """Every variant, validated; the first invalid one raises ``ScenarioError``."""
         result = []
-        # Memory-backed where there is one; a new name per variant, since rewriting one file
-        # in place makes ext4 flush it to disk every time (auto_da_alloc): 4 ms a variant.
-        shm = Path("/dev/shm")
-        with tempfile.TemporaryDirectory(prefix="labd-sweep-",
-                                         dir=shm if shm.is_dir() else None) as scratch:
-            for index, overrides in enumerate(self.points()):
-                path = Path(scratch) / f"{index}-{self.base.name}"
-                path.write_text(to_toml(apply_overrides(self.raw, overrides)))
-                try:
-                    scenario = load_scenario(path)
-                except ScenarioError as exc:
-                    where = ", ".join(f"{k}={v}" for k, v in overrides.items())
-                    raise ScenarioError(self.base, exc.key,
-                                        f"{exc.problem} (with {where})") from exc
-                finally:
-                    path.unlink()
-                result.append(Variant(index, overrides, scenario))
+        for index, overrides in enumerate(self.points()):
+            try:
+                scenario = validate_scenario(apply_overrides(self.raw, overrides), self.base)
+            except ScenarioError as exc:
+                where = ", ".join(f"{k}={v}" for k, v in overrides.items())
+                raise ScenarioError(self.base, exc.key, f"{exc.problem} (with {where})") from exc
+            result.append(Variant(index, overrides, scenario))
         return result

@@ -8,6 +8,7 @@ other variant goes through ``run_scenario`` unchanged. A variant that raises bec
 from __future__ import annotations
 
 import math
+import sys
 import time
 from typing import Any, Literal
 
@@ -25,11 +26,13 @@ _NOT_COLUMNS = ("controller", "final_q_rad")
 
 def worker_name() -> str:
     """The Dask worker's address, or ``local``."""
+    # A Dask worker has imported distributed already; a local process need not (2 s).
+    distributed = sys.modules.get("distributed")
+    if distributed is None:
+        return "local"
     try:
-        from distributed import get_worker
-
-        return str(get_worker().address)
-    except (ImportError, ValueError):
+        return str(distributed.get_worker().address)
+    except ValueError:
         return "local"
 
 
