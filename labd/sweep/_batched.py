@@ -264,7 +264,7 @@ def _parameters(scenarios: list[Scenario]) -> tuple[_Parameters, list[Disturbanc
 
 def integrate_pid_batch(
     scenarios: list[Scenario], *, rtol: float = 1e-5, atol: float = 1e-8,
-    max_step_s: float = 0.05,
+    max_step_s: float = 0.2,
 ) -> list[BatchOutcome]:
     """Simulate PID scenarios that share ``batch_key``, from rest, each with its own steps.
 
@@ -422,28 +422,33 @@ def _record(
     sizes: npt.NDArray[np.intp], rows: npt.NDArray[np.intp], t0: Array, t1: Array, y0: Array,
     y1: Array, history: _History,
 ) -> None:
-    """Fill the grid samples inside each accepted step: a cubic through the last 4 points."""
-    last = sizes[rows] - 1
-    while True:
-        index = np.minimum(next_sample[rows], last)
-        due = (next_sample[rows] <= last) & (grids[rows, index] <= t1 + 1e-12)
-        if not due.any():
-            break
-        r, s = rows[due], grids[rows[due], index[due]]
+    """Fill the grid samples inside each accepted step: a cubic through the last 4 points.
+
+    All the samples due in this step, of every variant, in one pass.
+    """
+    start = next_sample[rows]
+    # Each grid row is sorted (padded with inf): the samples due are those up to t1.
+    end = np.minimum((grids[rows] <= (t1 + 1e-12)[:, None]).sum(axis=1), sizes[rows])
+    due = np.maximum(end - start, 0)
+    if due.any():
+        owner = np.repeat(np.arange(rows.size), due)  # which of ``rows`` each sample is of
+        index = start[owner] + np.arange(owner.size) - np.repeat(np.cumsum(due) - due, due)
+        r = rows[owner]
+        s = grids[r, index]
         count = history.count[r]
-        value = np.empty((r.size, y0.shape[1]))
+        value = np.empty((owner.size, y0.shape[1]))
         for known in (0, 1, 2):  # previous points available: linear, quadratic, cubic
             pick = count == known
             if not pick.any():
                 continue
-            rr = r[pick]
-            nodes = np.concatenate([history.t[rr, 2 - known :], t0[due][pick, None],
-                                    t1[due][pick, None]], axis=1)
-            values = np.concatenate([history.y[rr, 2 - known :], y0[due][pick, None],
-                                     y1[due][pick, None]], axis=1)
+            o, rr = owner[pick], r[pick]
+            nodes = np.concatenate([history.t[rr, 2 - known :], t0[o, None], t1[o, None]],
+                                   axis=1)
+            values = np.concatenate([history.y[rr, 2 - known :], y0[o, None], y1[o, None]],
+                                    axis=1)
             value[pick] = _lagrange(nodes, values, s[pick])
-        samples[r, index[due]] = value
-        next_sample[r] += 1
+        samples[r, index] = value
+        next_sample[rows] = np.maximum(start, end)
     history.push(rows, t0, y0)
 
 
