@@ -108,8 +108,9 @@ def main() -> None:
     print(f"LSODA sequential: {runs} runs, median {statistics.median(walls) * 1e3:.1f} ms per run,"
           f" {lsoda_total:.1f} s for {args.variants}"
           + ("" if runs == args.variants else f" (scaled from {runs})"))
-    print(f"  ros2 (labd simulate's solver) for comparison: "
-          f"{run_scenario(variants[0].scenario).summary['solver_wall_s']:.3f} s per run")
+    first = variants[0].scenario
+    print(f"  {first.solver} (labd simulate's solver) for comparison: "
+          f"{run_scenario(first).summary['solver_wall_s']:.3f} s per run")
 
     for workers in [int(w) for w in args.workers.split(",")]:
         with tempfile.TemporaryDirectory() as out:
