@@ -1,11 +1,18 @@
 # Headless labd on the simulated plant. The install is the README's set-up (scripts/setup,
 # which scripts/serve runs), so the image and a fresh clone set up the same way; the image
-# leaves out the 3D view's viser (it runs --no-viz). .dockerignore keeps the host's .venv and
-# data/ out of the context. tests/packaging/test_docker.py replays this file's steps.
-FROM python:3.11-slim
+# leaves out the 3D view's viser (it runs --no-viz) and the test tools. .dockerignore keeps
+# the host's .venv and data/ out of the context. tests/packaging/test_docker.py replays this
+# file's steps; scripts/build-image builds it for real with podman on a Debian base made
+# locally (BASE is any image with bash, python3 >= 3.11 and its venv module).
+ARG BASE=python:3.11-slim-bookworm
+FROM ${BASE}
 WORKDIR /opt/labd
 COPY . .
-RUN ./scripts/setup
+# A build behind a TLS-inspecting proxy passes its CA bundle (a path mounted for the build
+# only, as scripts/build-image does): pip trusts it while installing, the image keeps nothing.
+ARG PIP_CERT
+# pip's cache is a build cache, kept by the builder across builds and never in the image.
+RUN --mount=type=cache,target=/root/.cache/pip ./scripts/setup
 ENV LABD_DATA_DIR=/var/lib/labd
 # Run records outlive the container: docker run -v labd-data:/var/lib/labd ...
 VOLUME /var/lib/labd
@@ -14,4 +21,4 @@ EXPOSE 8000
 # The loop asks for SCHED_FIFO and locked memory; give it --cap-add SYS_NICE --cap-add IPC_LOCK
 # (without them it runs at normal priority and says so in /api/status).
 # The 3D view binds loopback only (viser has no authentication), so it is off here.
-CMD [".venv/bin/labd", "serve", "--host", "0.0.0.0", "--no-viz"]
+CMD [".venv/bin/labd", "serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz"]

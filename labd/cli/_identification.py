@@ -1,19 +1,24 @@
 """The paper's identification of a prototype, as arithmetic on recorded open-loop runs.
 
-Model (EQUATIONS.md sections 1, 2 and 8), summed over the n joints with inertia neglected:
-``D0 thetadot = n u - k theta``, with ``u`` the moment (1) makes along the bending plane of
-the chambers' actual pressures, which follow the commanded ones through the regulators'
+Model (EQUATIONS.md sections 1, 2 and 8): the chain of n joints, each with stiffness k and
+damping D0, driven by the moment ``u`` that (1) makes along the bending plane of the
+chambers' actual pressures, which follow the commanded ones through the regulators'
 first-order lag. Hence:
 
 - statics (pressures held until settled): ``theta = (n c / k) x``, with ``x`` [bar] the
   projection of ``sum_i P_i e_i`` on the measured bending plane (for one chamber on a robot
   that bends freely, its pressure): the slope gives ``c = moment_per_bar_n_m`` once ``k`` is
   known, as the paper reads k off its linear theta-vs-pressure statics up to 2.5 bar;
-- steps (the paper's 1 bar per chamber): ``tau theta' = s r - theta`` behind the regulator
-  lag ``tau_r r' = x - r``; ``D0 = k tau``. The paper evaluates ``D0 = (n u - k theta) /
-  thetadot`` at the maximum velocity; the same relation is fitted here to every sample of
-  the responses (least squares on the model's exact ZOH response to the recorded commands),
-  which a 40 Hz tracker, its noise and the regulators' lag leave no other way to read.
+- steps (the paper's 1 bar per chamber): ``M(0) q'' + D0 q' + k q = u 1`` with
+  ``n u = slope k r`` behind the regulator lag ``tau_r r' = x - r``, fitted (D0, and tau_r
+  unless given) to every sample of the run by least squares on the model's exact ZOH
+  response to the recorded commands. The paper evaluates ``D0 = (n u - k theta) / thetadot``
+  at the maximum velocity, inertia neglected; on the prototype's scale (its slowest mode
+  near 16 Hz, lightly damped) read by a 40 Hz tracker behind tens of milliseconds of
+  regulator lag, that neglect costs several percent, and so did a single lumped inertia (the
+  response's shape is what tells the regulators' lag from the damping). M is the chain's at
+  rest, from the profile's length and mass (a ruler and a scale); its change with the bend
+  (3 % at 0.9 rad) moves D0 by about 0.1 %.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from labd.model import CHAMBER_DIRECTIONS
+from labd.model import CHAMBER_DIRECTIONS, Chain, mass_matrix
 
 __all__ = ["Plateau", "StaticsFit", "StepFit", "fit_statics", "fit_steps", "plateaus"]
 
@@ -121,103 +126,106 @@ class StepFit:
     regulator_lag_fitted: bool
     steps: int
     rms_residual_rad: float
+    damping_standard_error: float  # [N m s/rad], from the residuals' scatter
 
 
 @dataclass(frozen=True)
-class _Window:
-    times: np.ndarray  # sample times from the window's first tick [s]
+class _Trajectory:
+    times: np.ndarray  # sample times from the run's first tick [s]
     drives: np.ndarray  # x per tick, held until the next [bar]
     theta: np.ndarray  # measured [rad]
-    start_drive: float  # the settled drive before the step [bar]
-    start_theta: float  # the settled theta before it [rad]
 
 
-def _windows(rows: Rows, settle_s: float) -> list[_Window]:
-    """One window per step: from the first changed command to the next change after it."""
-    cut = plateaus(rows)
-    long_enough = [i for i, p in enumerate(cut)
-                   if rows[p.stop - 1]["t"] - rows[p.start]["t"] >= settle_s]
-    windows = []
-    for before, after in itertools.pairwise(long_enough):
-        prior, held = cut[before], cut[after]
-        pressed = held.pressures_bar if max(held.pressures_bar) > 0 else prior.pressures_bar
-        plane_rows = rows[held.start:held.stop] if max(held.pressures_bar) > 0 else \
-            rows[prior.start:prior.stop]
-        phi = float(np.mean([r["phi"] for r in plane_rows[len(plane_rows) // 2:]]))
-        if max(pressed) <= 0:
-            continue
-        span = rows[cut[before + 1].start:held.stop]
-        tail = rows[prior.start:prior.stop]
-        tail = tail[len(tail) // 2:]
-        t0 = span[0]["t"]
-        windows.append(_Window(
-            times=np.array([r["t"] - t0 for r in span]),
-            drives=np.array([_drive(_command(r), phi) for r in span]),
-            theta=np.array([r["theta"] for r in span]),
-            start_drive=_drive(prior.pressures_bar, phi),
-            start_theta=float(np.mean([r["theta"] for r in tail])),
-        ))
-    return windows
+def _trajectory(rows: Rows, settle_s: float) -> tuple[_Trajectory, int]:
+    """The whole run as one response to its held commands, and the number of steps in it.
 
-
-def _response(window: _Window, slope: float, intercept: float, tau: float,
-              tau_r: float, omega: float) -> np.ndarray:
-    """The model's theta at the window's sample times, driven by its held commands (exact).
-
-    ``theta'' = omega^2 (slope r + intercept - theta) - omega^2 tau theta'``: the lumped
-    inertia (``omega^2 = k / I``) changes the shape of a step, never its delay ``tau = D0/k``
-    (the area between a step and its response), which is why it is fitted too.
+    One trajectory, not a window per step: a window's start is never assumed settled, so a
+    regulator slower than the holds (or a step cut short) is followed as it really went. The
+    drive needs the bending plane, read where the chambers hold a pressure; each pattern of
+    pressed chambers keeps the plane of its long plateaus (at 0 bar the drive is 0 anyway).
     """
-    # State (r, theta, theta') with inputs (x, 1) held per tick: one matrix exponential per
-    # distinct tick length (to 0.1 ms; the loop's jitter is far below), then products.
-    w2 = omega * omega
-    a_matrix = np.array([[-1.0 / tau_r, 0.0, 0.0], [0.0, 0.0, 1.0],
-                         [w2 * slope, -w2, -w2 * tau]])
-    b_matrix = np.array([[1.0 / tau_r, 0.0], [0.0, 0.0], [0.0, w2 * intercept]])
-    augmented = np.zeros((5, 5))
-    augmented[:3, :3], augmented[:3, 3:] = a_matrix, b_matrix
+    cut = plateaus(rows)
+    planes: dict[tuple[bool, ...], list[float]] = {}
+    for plateau in cut:
+        if max(plateau.pressures_bar) > 0 and \
+                rows[plateau.stop - 1]["t"] - rows[plateau.start]["t"] >= settle_s:
+            held = rows[plateau.start:plateau.stop]
+            planes.setdefault(tuple(p > 0 for p in plateau.pressures_bar), []).extend(
+                r["phi"] for r in held[len(held) // 2:])
+    plane = {pattern: float(np.mean(phis)) for pattern, phis in planes.items()}
+    steps = sum(1 for before, after in itertools.pairwise(cut)
+                if max(before.pressures_bar) == 0 < max(after.pressures_bar)
+                or max(after.pressures_bar) == 0 < max(before.pressures_bar))
+    if not plane or steps == 0:
+        raise ValueError("no pressure steps with settled plateaus in the run")
+    drives = []
+    for row in rows:
+        command = _command(row)
+        pattern = tuple(p > 0 for p in command)
+        phi = plane.get(pattern, next(iter(plane.values())))
+        drives.append(_drive(command, phi) if any(pattern) else 0.0)
+    t0 = rows[0]["t"]
+    return _Trajectory(times=np.array([r["t"] - t0 for r in rows]), drives=np.array(drives),
+                       theta=np.array([r["theta"] for r in rows])), steps
+
+
+def _response(run: _Trajectory, slope: float, intercept: float, chain: Chain,
+              damping: float, tau_r: float) -> np.ndarray:
+    """The chain's theta at the run's sample times, driven by its held commands (exact ZOH).
+
+    State ``(r, q, q')`` with inputs ``x`` held per tick: one matrix exponential per distinct
+    tick length (to 0.1 ms; the loop's jitter is far below), then products. The run starts
+    from rest (the identification vents and waits before its first step).
+    """
+    n, k = chain.n, chain.stiffness
+    m_inv = np.linalg.inv(mass_matrix(chain, np.zeros(n)))
+    size = 1 + 2 * n
+    augmented = np.zeros((size + 1, size + 1))  # [[A, B], [0, 0]]
+    augmented[0, 0], augmented[0, size] = -1.0 / tau_r, 1.0 / tau_r
+    augmented[1:1 + n, 1 + n:size] = np.eye(n)
+    augmented[1 + n:size, 0] = m_inv @ np.ones(n) * (slope * k / n)
+    augmented[1 + n:size, 1:1 + n] = -k * m_inv
+    augmented[1 + n:size, 1 + n:size] = -damping * m_inv
     steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-    predicted = np.empty_like(window.theta)
-    state = np.array([window.start_drive, window.start_theta, 0.0])
-    predicted[0] = state[1]
-    for k in range(1, len(window.times)):
-        h = round(float(window.times[k] - window.times[k - 1]), 4)
+    predicted = np.empty_like(run.theta)
+    state = np.zeros(size)
+    state[0], state[1:1 + n] = run.drives[0], slope * run.drives[0] / n
+    predicted[0] = state[1:1 + n].sum() + intercept
+    for i in range(1, len(run.times)):
+        h = round(float(run.times[i] - run.times[i - 1]), 4)
         if h not in steps:
             phi = scipy.linalg.expm(augmented * h)
-            steps[h] = (phi[:3, :3], phi[:3, 3:])
+            steps[h] = (phi[:size, :size], phi[:size, size])
         transition, gain = steps[h]
-        state = transition @ state + gain @ np.array([window.drives[k - 1], 1.0])
-        predicted[k] = state[1]
+        state = transition @ state + gain * run.drives[i - 1]
+        predicted[i] = state[1:1 + n].sum() + intercept
     return predicted
 
 
-def fit_steps(rows: Rows, slope: float, intercept: float, settle_s: float,
+def fit_steps(rows: Rows, slope: float, intercept: float, chain: Chain, settle_s: float,
               regulator_lag_s: float | None) -> StepFit:
-    """Fit the mechanical time constant (and the regulator lag when not given) to the steps."""
-    windows = _windows(rows, settle_s)
-    if not windows:
-        raise ValueError("no pressure steps with settled plateaus on both sides in the run")
+    """Fit the damping D0 (and the regulator lag when not given) to the steps.
 
+    ``chain`` gives the joints, the geometry and k; its damping is not used.
+    """
+    run, steps = _trajectory(rows, settle_s)
     fixed_lag = None if regulator_lag_s is None else max(regulator_lag_s, 1e-6)
 
     def residuals(logs: np.ndarray) -> np.ndarray:
-        tau, omega = math.exp(logs[0]), math.exp(logs[1])
-        tau_r = math.exp(logs[2]) if fixed_lag is None else fixed_lag
-        return np.concatenate([w.theta - _response(w, slope, intercept, tau, tau_r, omega)
-                               for w in windows])
+        tau_r = math.exp(logs[1]) if fixed_lag is None else fixed_lag
+        return run.theta - _response(run, slope, intercept, chain, math.exp(logs[0]), tau_r)
 
-    # Starting guesses: a few ms for the manipulator, a stiff (inertia-free) 1/omega.
-    guess = [math.log(0.005), math.log(300.0)] + ([math.log(0.03)] if fixed_lag is None else [])
-    lower = [math.log(1e-5), math.log(10.0)] + ([math.log(1e-5)] if fixed_lag is None else [])
-    upper = [0.0, math.log(1e5)] + ([0.0] if fixed_lag is None else [])
+    # Starting guesses: D0 of a few ms times k, tens of ms for the regulators.
+    guess = [math.log(0.005 * chain.stiffness)] + ([math.log(0.03)] if fixed_lag is None else [])
+    lower = [math.log(1e-5 * chain.stiffness)] + ([math.log(1e-4)] if fixed_lag is None else [])
+    upper = [math.log(1.0 * chain.stiffness)] + ([0.0] if fixed_lag is None else [])
     solution = scipy.optimize.least_squares(residuals, guess, bounds=(lower, upper))
-    tau = math.exp(solution.x[0])
-    if fixed_lag is None:
-        # The manipulator and the regulators trade their lags in the response: the
-        # regulators are taken to be the slower (tens of ms against the prototype's few).
-        tau_r = math.exp(solution.x[2])
-        tau, tau_r = min(tau, tau_r), max(tau, tau_r)
-    else:
-        tau_r = fixed_lag
+    damping = math.exp(solution.x[0])
+    tau_r = math.exp(solution.x[1]) if fixed_lag is None else fixed_lag
     rms = math.sqrt(float(np.mean(solution.fun**2)))
-    return StepFit(tau, tau_r, regulator_lag_s is None, len(windows), rms)
+    # The noise's share of the error: the fit's standard error (residuals taken as white).
+    dof = max(len(solution.fun) - len(solution.x), 1)
+    covariance = np.linalg.pinv(solution.jac.T @ solution.jac) * float(solution.fun @ solution.fun) / dof
+    relative_error = math.sqrt(max(float(covariance[0, 0]), 0.0))  # of log D0
+    return StepFit(damping / chain.stiffness, tau_r, regulator_lag_s is None, steps, rms,
+                   damping * relative_error)

@@ -19,6 +19,9 @@ from typing import Any
 
 from labd.cli._identification import fit_statics, fit_steps
 from labd.client import LabdClient, LabdClientError
+from labd.core import ConfigError
+from labd.model import Chain
+from labd.profiles import load_profile
 
 
 def register(subparsers: Any) -> None:
@@ -29,8 +32,13 @@ def register(subparsers: Any) -> None:
     identify.add_argument("url", help="the daemon, e.g. http://127.0.0.1:8000")
     identify.add_argument("--stiffness", type=float, required=True, metavar="K",
                           help="joint stiffness k [N m/rad] (the statics give c/k only)")
-    identify.add_argument("--joints", type=int, default=3,
-                          help="joints n of the model (default 3, the paper's)")
+    identify.add_argument("--joints", type=int, default=None,
+                          help="joints n of the model (default: the daemon's profile's)")
+    identify.add_argument("--length", type=float, default=None, metavar="M",
+                          help="the manipulator's length [m] (default: the daemon's profile's)")
+    identify.add_argument("--mass", type=float, default=None, metavar="KG",
+                          help="its mass [kg] (default: the daemon's profile's); the steps' "
+                          "model is the chain (2) with masses along its length")
     identify.add_argument("--levels", default="0.5,1,1.5,2,2.5",
                           help="static pressures per chamber [bar] (default up to 2.5)")
     identify.add_argument("--step", type=float, default=1.0, help="step size [bar] (default 1)")
@@ -42,8 +50,7 @@ def register(subparsers: Any) -> None:
     identify.add_argument("--chambers", default="0,1,2", help="chambers to use (default all)")
     identify.add_argument("--regulator-lag", type=float, default=None, metavar="S",
                           help="the pressure regulators' time constant [s], if known "
-                          "(default: fitted with the manipulator's; the slower one is taken "
-                          "as the regulators')")
+                          "(default: fitted with the damping)")
     identify.add_argument("--token", default=None, help="default: $LABD_TOKEN")
     identify.set_defaults(handler=_identify)
 
@@ -66,8 +73,12 @@ def _identify(args: argparse.Namespace) -> int:
             raise ValueError("--chambers: chambers are 0, 1 and 2")
         if not (args.stiffness > 0 and math.isfinite(args.stiffness)):
             raise ValueError("--stiffness must be positive")
-        if args.joints < 1 or args.repeats < 1 or args.step <= 0:
+        if (args.joints is not None and args.joints < 1) or args.repeats < 1 or args.step <= 0:
             raise ValueError("--joints and --repeats must be >= 1, --step > 0")
+        for name in ("length", "mass"):
+            value = getattr(args, name)
+            if value is not None and not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"--{name} must be positive")
         if args.regulator_lag is not None and args.regulator_lag < 0:
             raise ValueError("--regulator-lag must be >= 0")
     except ValueError as exc:
@@ -81,6 +92,22 @@ def _identify(args: argparse.Namespace) -> int:
         return 1
     print(json.dumps(result, indent=2))
     return 0
+
+
+def _chain(args: argparse.Namespace, profile_name: str) -> Chain:
+    """The steps' model: joints, length and mass as given, else the daemon's profile's."""
+    joints, length, mass = args.joints, args.length, args.mass
+    if joints is None or length is None or mass is None:
+        try:
+            plant = load_profile(profile_name).plant
+        except ConfigError as exc:
+            raise ValueError(f"the daemon's profile {profile_name!r} is not readable here "
+                             f"({exc}); give --joints, --length and --mass") from None
+        joints = plant.joints if joints is None else joints
+        length = plant.length_m if length is None else length
+        mass = plant.mass_kg if mass is None else mass
+    # The damping is what the steps identify; the chain's own is a placeholder.
+    return Chain.paper(joints, length=length, mass=mass, stiffness=args.stiffness, damping=0.0)
 
 
 def _hold(lab: LabdClient, chambers: dict[int, float], seconds: float) -> None:
@@ -98,6 +125,7 @@ def identify(lab: LabdClient, args: argparse.Namespace, levels: list[float],
     if status["state"] != "IDLE":
         raise LabdClientError(f"labd is {status['state']}: identification starts from IDLE")
     before = status["controller"]
+    chain = _chain(args, status["profile"])
     settle, hold = args.settle, args.hold
     try:
         lab.set_controller("open_loop", p0=0.0, p1=0.0, p2=0.0)
@@ -119,9 +147,9 @@ def identify(lab: LabdClient, args: argparse.Namespace, levels: list[float],
         lab.set_controller(before["kind"], **before["gains"])
     statics = fit_statics(lab.samples(statics_run["id"]), settle)
     steps = fit_steps(lab.samples(steps_run["id"]), statics.slope_rad_per_bar,
-                      statics.intercept_rad, settle_s=0.5 * hold,
+                      statics.intercept_rad, chain, settle_s=0.5 * hold,
                       regulator_lag_s=args.regulator_lag)
-    k, n = args.stiffness, args.joints
+    k, n = args.stiffness, chain.n
     c = statics.slope_rad_per_bar * k / n
     damping = k * steps.time_constant_s
     fragment = (f"[plant]\ndamping_n_m_s_per_rad = {damping:.4g}\n\n"
@@ -129,6 +157,8 @@ def identify(lab: LabdClient, args: argparse.Namespace, levels: list[float],
     return {
         "moment_per_bar_n_m": c,
         "damping_n_m_s_per_rad": damping,
+        # The tracker noise's share of its error (one standard error; more --repeats shrink it).
+        "damping_standard_error_n_m_s_per_rad": steps.damping_standard_error,
         "stiffness_n_m_per_rad": k,
         "joints": n,
         "statics": {

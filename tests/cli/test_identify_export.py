@@ -50,9 +50,13 @@ def test_identify_recovers_the_sim_profiles_calibration_and_damping(
 ) -> None:
     c, damping = identified["moment_per_bar_n_m"], identified["damping_n_m_s_per_rad"]
     assert c == pytest.approx(SIM.actuation.moment_per_bar_n_m, rel=0.02)
-    # The sim integrates the plant and the regulators' lag in one error-controlled step per
-    # tick (issue 12), so its damping is the profile's; the tracker's noise costs ~5 %.
-    assert damping == pytest.approx(SIM.plant.damping_n_m_s_per_rad, rel=0.08)
+    # The step fit's model is the sim's chain, linearised at rest: without noise it is within
+    # 0.3 % at any lag (tests/cli/test_identification_lags.py); the tracker's noise adds
+    # about 2 % (one standard error, which the fit reports) with these three repeats.
+    error = identified["damping_standard_error_n_m_s_per_rad"]
+    assert 0 < error < 0.03 * SIM.plant.damping_n_m_s_per_rad
+    assert abs(damping - SIM.plant.damping_n_m_s_per_rad) < \
+        3 * error + 0.003 * SIM.plant.damping_n_m_s_per_rad
     assert identified["steps"]["regulator_lag_s"] == pytest.approx(
         SIM.emulator.regulator_lag_s, rel=0.05)
     statics = identified["statics"]

@@ -77,7 +77,11 @@ def build_context(folder: Path, dockerignore: str) -> list[str]:
 def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> None:
     steps = instructions((ROOT / "Dockerfile").read_text())
     kinds = [kind for kind, _ in steps]
-    assert kinds[0] == "FROM" and "COPY" in kinds and "RUN" in kinds and kinds[-1] == "CMD"
+    first = kinds.index("FROM")  # only ARGs before it: the base image is an argument
+    assert set(kinds[:first]) <= {"ARG"} and "COPY" in kinds and "RUN" in kinds
+    assert kinds[-1] == "CMD"
+    command = json.loads(steps[-1][1])
+    assert command[1:] == ["serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz"]
 
     host = copy_checkout(tmp_path / "host")
     (host / ".venv" / "bin").mkdir(parents=True)
@@ -105,6 +109,11 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
                 (workdir / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(host / name, workdir / name, follow_symlinks=False)
         elif kind == "RUN":
+            # A cache mount (pip's) changes nothing in the image: here the host's cache serves.
+            while argument.startswith("--mount="):
+                option, _, argument = argument.partition(" ")
+                assert "type=cache" in option, f"RUN {option}: only cache mounts are replayed"
+                argument = argument.lstrip()
             done = subprocess.run(["/bin/sh", "-c", argument], cwd=workdir, env=env,
                                   capture_output=True, text=True, timeout=240)
             assert done.returncode == 0, f"RUN {argument}:\n{done.stdout}\n{done.stderr}"
@@ -116,7 +125,6 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
     assert env.get("LABD_DATA_DIR") in volumes, "run records must live in a VOLUME"
 
     # The CMD as the container runs it; the data folder and port moved into the temp folder.
-    command = json.loads(steps[-1][1])
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
