@@ -4,8 +4,8 @@ Starts ``labd serve`` on the sim profile (its own data folder, a free port, the 
 ``scripts/serve`` runs it), records three trials of a step to pi/8 (the repeatability
 experiment, for the comparison chart), arms at rest and opens the dashboard in Debian's
 headless chromium (driven by Playwright, which downloads nothing): it ticks the three runs
-and opens their comparison; two seconds later it types a setpoint of 0.4 rad and applies it, and eight
-seconds into the response the whole page is saved, RUNNING (default
+and opens their comparison; two seconds later it types a setpoint of 0.4 rad and applies
+it, and eight seconds into the response the whole page is saved, RUNNING (default
 docs/figures/dashboard.png).
 """
 

@@ -213,7 +213,9 @@ def fit_steps(rows: Rows, slope: float, intercept: float, chain: Chain, settle_s
 
     def residuals(logs: np.ndarray) -> np.ndarray:
         tau_r = math.exp(logs[1]) if fixed_lag is None else fixed_lag
-        return run.theta - _response(run, slope, intercept, chain, math.exp(logs[0]), tau_r)
+        predicted = _response(run, slope, intercept, chain, math.exp(logs[0]), tau_r)
+        difference: np.ndarray = run.theta - predicted
+        return difference
 
     # Starting guesses: D0 of a few ms times k, tens of ms for the regulators.
     guess = [math.log(0.005 * chain.stiffness)] + ([math.log(0.03)] if fixed_lag is None else [])
@@ -225,7 +227,8 @@ def fit_steps(rows: Rows, slope: float, intercept: float, chain: Chain, settle_s
     rms = math.sqrt(float(np.mean(solution.fun**2)))
     # The noise's share of the error: the fit's standard error (residuals taken as white).
     dof = max(len(solution.fun) - len(solution.x), 1)
-    covariance = np.linalg.pinv(solution.jac.T @ solution.jac) * float(solution.fun @ solution.fun) / dof
+    scatter = float(solution.fun @ solution.fun) / dof
+    covariance = np.linalg.pinv(solution.jac.T @ solution.jac) * scatter
     relative_error = math.sqrt(max(float(covariance[0, 0]), 0.0))  # of log D0
     return StepFit(damping / chain.stiffness, tau_r, regulator_lag_s is None, steps, rms,
                    damping * relative_error)
