@@ -25,6 +25,7 @@ import json
 import sys
 from typing import Any, TextIO
 
+from labd.cli._probe_common import add_probe_parser, non_negative_float, positive_float
 from labd.hardware import TransportError, open_transport
 from labd.hardware.board import (
     FULL_SCALE_MV,
@@ -41,21 +42,19 @@ _SUBCOMMAND = "probe-board"
 
 def register(subparsers: Any) -> None:
     """Add ``probe-board`` to the ``labd`` sub-command parsers."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        _SUBCOMMAND,
-        help="drive the mbed regulator board and print its status reports as JSON lines",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
-    )
-    parser.add_argument("url", help="serial port: /dev/ttyACM0, a pty, or a pyserial URL")
+    parser = add_probe_parser(
+        subparsers, _SUBCOMMAND,
+        "drive the mbed regulator board and print its status reports as JSON lines", __doc__,
+        "serial port: /dev/ttyACM0, a pty, or a pyserial URL")
     parser.add_argument("--volts", type=_three_volts, default=None, metavar="A,B,C",
                         help="output voltages [V], each 0..3.3 (default: stay vented)")
-    parser.add_argument("--seconds", type=_non_negative, default=2.0, metavar="S",
+    parser.add_argument("--seconds", type=non_negative_float, default=2.0, metavar="S",
                         help="how long to run (default 2; 0: until interrupted)")
     parser.add_argument("--watchdog", type=float, default=0.2, metavar="S",
                         help="watchdog timeout to configure [s] (default 0.2)")
-    parser.add_argument("--rate", type=_positive, default=40.0, metavar="HZ",
+    parser.add_argument("--rate", type=positive_float, default=40.0, metavar="HZ",
                         help="set-points per second (default 40, the control rate)")
-    parser.add_argument("--status-period", type=_positive, default=0.1, metavar="S",
+    parser.add_argument("--status-period", type=positive_float, default=0.1, metavar="S",
                         help="ask for a STATUS report this often [s] (default 0.1)")
     parser.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     parser.set_defaults(handler=run)
@@ -159,17 +158,3 @@ def _three_volts(text: str) -> tuple[float, float, float]:
         if not 0.0 <= v <= FULL_SCALE_MV / 1000:
             raise argparse.ArgumentTypeError(f"{v} V is outside 0..{FULL_SCALE_MV / 1000} V")
     return values[0], values[1], values[2]
-
-
-def _non_negative(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value

@@ -21,6 +21,7 @@ import json
 import sys
 from typing import Any, TextIO
 
+from labd.cli._probe_common import add_probe_parser, non_negative_int, positive_float
 from labd.hardware import (
     AuroraDriver,
     AuroraError,
@@ -39,17 +40,12 @@ _SUBCOMMAND = "probe-tracker"
 
 def register(subparsers: Any) -> None:
     """Add ``probe-tracker`` to the ``labd`` sub-command parsers."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        _SUBCOMMAND,
-        help="connect to an NDI Aurora and print its frames as JSON lines",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
-    )
-    parser.add_argument(
-        "url", help="serial port: device path, pty, socket://host:port (pyserial URL)"
-    )
+    parser = add_probe_parser(
+        subparsers, _SUBCOMMAND, "connect to an NDI Aurora and print its frames as JSON lines",
+        __doc__, "serial port: device path, pty, socket://host:port (pyserial URL)")
     parser.add_argument(
         "--frames",
-        type=_non_negative_int,
+        type=non_negative_int,
         default=0,
         metavar="N",
         help="stop after N frames (default 0: until interrupted)",
@@ -82,7 +78,7 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--reset-timeout",
-        type=_positive_float,
+        type=positive_float,
         default=AuroraSettings.reset_timeout_s,
         metavar="S",
         help="longest wait for the tracker to come back from a serial break "
@@ -181,17 +177,3 @@ def frame_record(
             phi_rad=phi,
         )
     return record
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
