@@ -103,7 +103,7 @@ def test_setpoint_asks_token_once_and_theta_follows(idle_daemon: Daemon, page: P
     wait_samples(page, samples(page) + 40)  # let the chart show the settled response
     height = page.evaluate("document.documentElement.scrollHeight")
     page.set_viewport_size({"width": VIEWPORT["width"], "height": height})
-    page.screenshot(path=str(FIGURES / "dashboard.png"))
+    page.screenshot(path=str(FIGURES / "dashboard-setpoint.png"))  # README: scripts/screenshot
 
 
 def test_estop_button(idle_daemon: Daemon, authed: None, page: Page) -> None:
