@@ -11,7 +11,7 @@ COPY . .
 # A build behind a TLS-inspecting proxy passes its CA bundle (a path mounted for the build
 # only, as scripts/build-image does): pip trusts it while installing, the image keeps nothing.
 ARG PIP_CERT
-# pip's cache is a build cache, kept by the builder across builds and never in the image.
+# pip's cache goes to a build cache mount (BuildKit keeps it for the next build), not the image.
 RUN --mount=type=cache,target=/root/.cache/pip ./scripts/setup
 ENV LABD_DATA_DIR=/var/lib/labd
 # Run records outlive the container: docker run -v labd-data:/var/lib/labd ...
