@@ -61,3 +61,22 @@ def test_the_step_fit_finds_the_damping_behind_any_regulator_lag(lag_s: float) -
     assert damping == pytest.approx(plant.damping_n_m_s_per_rad, rel=0.005)
     assert fit.regulator_lag_s == pytest.approx(lag_s, rel=0.01)
     assert fit.steps == 8 and fit.rms_residual_rad < 5e-4
+
+
+def test_the_chain_comes_from_the_daemons_profile_or_the_options() -> None:
+    from argparse import Namespace
+
+    from labd.cli._identify import _chain
+
+    unknown = Namespace(joints=None, length=None, mass=None, stiffness=0.004)
+    with pytest.raises(ValueError, match="give --joints, --length and --mass"):
+        _chain(unknown, "no-such-profile")
+    given = _chain(Namespace(joints=2, length=0.05, mass=0.002, stiffness=0.004),
+                   "no-such-profile")
+    assert given.n == 2
+    assert float(sum(given.lengths)) + given.stub_length == pytest.approx(0.05)
+    sim = _chain(Namespace(joints=None, length=None, mass=0.003, stiffness=0.004), "sim")
+    assert sim.n == SIM.plant.joints
+    assert float(sum(sim.lengths)) + sim.stub_length == pytest.approx(SIM.plant.length_m)
+    # the moving links carry their share of the mass (the stub at the base does not move)
+    assert float(sum(sim.masses)) == pytest.approx(0.003 * sum(sim.lengths) / SIM.plant.length_m)
