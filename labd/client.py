@@ -111,6 +111,20 @@ class _Call(Generic[T]):
     read: Callable[[httpx.Response], T]
     body: Any = None
 
+    def reply(self, response: httpx.Response) -> T:
+        """The reply read, or the daemon's refusal raised."""
+        _raise_for(response)
+        return self.read(response)
+
+
+@contextlib.contextmanager
+def _transport_errors(base_url: httpx.URL) -> Iterator[None]:
+    """A request that never got an answer, as a :class:`LabdConnectionError`."""
+    try:
+        yield
+    except httpx.TransportError as exc:
+        raise _connection_error(base_url, exc) from exc
+
 
 def _json(response: httpx.Response) -> Any:
     return response.json()
@@ -507,12 +521,9 @@ class LabdClient:
     # -- plumbing ----------------------------------------------------------------------------
 
     def _do(self, call: _Call[T]) -> T:
-        try:
+        with _transport_errors(self._http.base_url):
             response = self._http.request(call.method, call.path, json=call.body)
-        except httpx.TransportError as exc:
-            raise _connection_error(self._http.base_url, exc) from exc
-        _raise_for(response)
-        return call.read(response)
+        return call.reply(response)
 
 
 # -- the asyncio client ----------------------------------------------------------------------
@@ -715,12 +726,9 @@ class AsyncLabdClient:
         return _parse_events(await self.file(run_id, "events.jsonl"))
 
     async def _do(self, call: _Call[T]) -> T:
-        try:
+        with _transport_errors(self._http.base_url):
             response = await self._http.request(call.method, call.path, json=call.body)
-        except httpx.TransportError as exc:
-            raise _connection_error(self._http.base_url, exc) from exc
-        _raise_for(response)
-        return call.read(response)
+        return call.reply(response)
 
 
 # -- replies -----------------------------------------------------------------------------
