@@ -51,6 +51,11 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (site / "labd_test_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--no-deps", "--no-index",
                     str(wheel)], check=True, capture_output=True, timeout=120)
+    # The simulator's kernel compiles once per install (numba caches it beside the installed
+    # source), as scripts/setup does for a checkout: 25 s here, longer than a daemon's start
+    # may take when the machine is loaded.
+    subprocess.run([str(python), "-c", "from labd.plant import kernel; kernel.warm()"],
+                   check=True, capture_output=True, timeout=240)
     return venv / "bin"
 
 
@@ -100,7 +105,9 @@ def test_the_installed_daemon_serves_the_dashboard(installed: Path, tmp_path: Pa
             [str(installed / "labd"), "serve", "--no-viz", "--no-realtime", "--port", str(port)],
             cwd=tmp_path, env=_environment(tmp_path), stdout=out, stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + 30
+        # A fresh install's first start (every module imported for the first time, in two
+        # processes) took 45 s on a loaded 2-core machine, the next 11 s.
+        deadline = time.monotonic() + 120
         page = None
         while page is None:
             assert proc.poll() is None, log.read_text()
