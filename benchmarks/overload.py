@@ -8,10 +8,11 @@ First the machine's own noise floor for the same time (benchmarks/noise_floor.py
 load in turn against one daemon, RUNNING at theta_d = pi/6, started under `prlimit
 --nofile=1024:1024` (the common limit). While a load runs, a prober in a separate process
 (so the load generator's own CPU does not delay it) arms, waits 150 ms, e-stops and resets,
-five times a second, timing each POST /api/estop (on a new connection) from request to
-reply; the daemon vents
-before it replies, so this bounds request-to-vented. The same prober times `labd estop`'s
-path (the control socket, no HTTP). Missed ticks are the loop's overrun count over the load.
+five times a second, taking turns between three paths: POST /api/estop on the API's port, POST
+/api/estop on the control process's own e-stop port (both on a new connection, raw sockets,
+timed from connect to the whole reply; the daemon vents before it replies, so this bounds
+request-to-vented) and `labd estop`'s path (the control socket, no HTTP). Missed ticks are the
+loop's overrun count over the load.
 """
 
 from __future__ import annotations
@@ -38,6 +39,19 @@ HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 LOADS = ("idle", "silent", "listing", "bodies", "recordings", "websockets", "metadata")
 
 
+PATHS = (("http_ms", "API port"), ("door_ms", "e-stop port"), ("socket_ms", "labd estop"))
+# Request to vented (the control process's CLOCK_MONOTONIC at the vent, in the reply).
+TO_VENT = tuple((key.replace("_ms", "_vent_ms"), f"{label} to vent") for key, label in PATHS)
+PROBER_PRIORITY = 30  # below the loop's 40
+
+
+def summary(values: list[float], sep: str = "/") -> str:
+    if not values:
+        return "-"
+    return (f"{statistics.median(values):.2f}{sep}{percentile(values, 99):.2f}{sep}"
+            f"{max(values):.2f} (n {len(values)})")
+
+
 def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
@@ -46,33 +60,62 @@ def percentile(values: list[float], q: float) -> float:
 # -- the prober (a child process) ---------------------------------------------------------
 
 
+def post_raw(port: int, path: str) -> tuple[float, bytes]:
+    """POST on a new loopback connection, timed from connect to the whole reply (ms).
+
+    A raw socket rather than httpx: the client's own Python (1-2 ms a request for httpx on a
+    loaded machine) is not the daemon's latency.
+    """
+    request = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\n"
+               "Connection: close\r\n\r\n").encode()
+    t0 = time.perf_counter()
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(request)
+        reply = b""
+        while chunk := sock.recv(65536):
+            reply += chunk
+    return 1e3 * (time.perf_counter() - t0), reply
+
+
 def probe(base: str, data_dir: str, seconds: float) -> None:
     from labd.daemon._control import control_socket_path, send_estop
 
     socket_path = control_socket_path(Path(data_dir))
-    http_ms: list[float] = []
-    socket_ms: list[float] = []
+    try:  # the time measured is then the daemon's, not this prober's wait for a core
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PROBER_PRIORITY))
+    except OSError as exc:
+        print(f"prober at normal priority ({exc.strerror})", file=sys.stderr)
+    times: dict[str, list[float]] = {key: [] for key, _ in PATHS + TO_VENT}
+    api_port = int(base.rsplit(":", 1)[1])
     # A fresh connection per request, as a press of the button after a while would make:
     # under the silent-connection load an idle keep-alive connection is the first evicted.
     fresh = httpx.Limits(max_keepalive_connections=0)
     with httpx.Client(base_url=base, headers=HEADERS, timeout=10, limits=fresh) as http:
+        door_port = int(http.get("/api/status").json()["control"]["estop_door"]["port"])
         end = time.monotonic() + seconds
-        use_socket = False
+        turn = 0
         while time.monotonic() < end:
             http.post("/api/arm")
             time.sleep(0.15)
-            t0 = time.perf_counter()
-            if use_socket:
-                send_estop(socket_path, "overload probe")
-                socket_ms.append(1e3 * (time.perf_counter() - t0))
+            path = ("http_ms", "door_ms", "socket_ms")[turn % 3]
+            sent = time.monotonic()
+            if path == "socket_ms":
+                t0 = time.perf_counter()
+                reply = send_estop(socket_path, "overload probe")
+                times[path].append(1e3 * (time.perf_counter() - t0))
+                result = reply["result"]
             else:
-                reply = http.post("/api/estop")
-                http_ms.append(1e3 * (time.perf_counter() - t0))
-                assert reply.json()["state"] == "ESTOP", reply.text
-            use_socket = not use_socket
+                ms, raw = post_raw(api_port if path == "http_ms" else door_port, "/api/estop")
+                times[path].append(ms)
+                assert raw.startswith(b"HTTP/1.1 200"), raw[:200]
+                result = json.loads(raw.split(b"\r\n\r\n", 1)[1])
+            assert result["state"] == "ESTOP", result
+            times[path.replace("_ms", "_vent_ms")].append(
+                1e3 * (result["vented_monotonic_s"] - sent))
+            turn += 1
             http.post("/api/estop/reset")
             time.sleep(0.05)
-    print(json.dumps({"http_ms": http_ms, "socket_ms": socket_ms}))
+    print(json.dumps(times))
 
 
 # -- the loads ------------------------------------------------------------------------------
@@ -189,9 +232,12 @@ async def load_metadata(base: str, stop: asyncio.Event) -> str:
         meta = {"blob": "m" * (60 * 1024)}
         reply = await http.post("/api/runs", json={"metadata": meta})
         assert reply.status_code == 201, reply.text
-        refused = (await http.post("/api/runs", content=json.dumps(
-            {"metadata": {"blob": "m" * (5 << 20)}}),
-            headers={"Content-Type": "application/json"})).status_code
+        try:
+            refused: int | str = (await http.post("/api/runs", content=json.dumps(
+                {"metadata": {"blob": "m" * (5 << 20)}}),
+                headers={"Content-Type": "application/json"})).status_code
+        except httpx.TransportError as exc:  # the reply came while httpx was still sending
+            refused = f"the connection closed ({type(exc).__name__})"
         while not stop.is_set():
             await http.get("/api/status")
             polls += 1
@@ -273,22 +319,21 @@ async def main() -> None:
                 status = (await http.get("/api/status")).json()
                 missed = status["timing"]["overruns"] - before
                 result = json.loads(out)
-                rows.append((name, missed, result["http_ms"], result["socket_ms"], note))
-                print(f"{name}: {missed} missed ticks; e-stop HTTP p50 "
-                      f"{statistics.median(result['http_ms']):.2f} ms p99 "
-                      f"{percentile(result['http_ms'], 99):.2f} max "
-                      f"{max(result['http_ms']):.2f} (n {len(result['http_ms'])}); socket p99 "
-                      f"{percentile(result['socket_ms'], 99):.2f} ms; {note}", flush=True)
+                rows.append((name, missed, result, note))
+                print(f"{name}: {missed} missed ticks; e-stop p50/p99/max ms: "
+                      + "; ".join(f"{label} {summary(result[key])}"
+                                  for key, label in PATHS + TO_VENT)
+                      + f"; {note}", flush=True)
             final = (await http.get("/api/status")).json()
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
-    print("\n| load | missed ticks | e-stop HTTP p50 / p99 / max [ms] | labd estop p99 [ms] |")
-    print("|---|---|---|---|")
-    for name, missed, http_ms, socket_ms, _ in rows:
-        print(f"| {name} | {missed} | {statistics.median(http_ms):.2f} / "
-              f"{percentile(http_ms, 99):.2f} / {max(http_ms):.2f} | "
-              f"{percentile(socket_ms, 99):.2f} |")
+    print("\n| load | missed ticks | " + " | ".join(
+        f"{label} p50 / p99 / max [ms]" for _, label in PATHS + TO_VENT) + " |")
+    print("|---|---|" + "---|" * len(PATHS + TO_VENT))
+    for name, missed, result, _ in rows:
+        print(f"| {name} | {missed} | "
+              + " | ".join(summary(result[key], " / ") for key, _ in PATHS + TO_VENT) + " |")
     print(json.dumps({"realtime": final["realtime"], "timing": final["timing"]}))
 
 

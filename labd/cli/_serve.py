@@ -27,6 +27,10 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--no-viz", action="store_true", help="do not start the 3D view")
     serve.add_argument("--viz-port", type=int, default=None,
                        help="3D view port (default LABD_VIZ_PORT or a free one)")
+    serve.add_argument("--estop-port", type=int, default=None,
+                       help="the control process's own e-stop port, POST /api/estop there "
+                       "whatever load the API port is under (default LABD_ESTOP_PORT or a "
+                       "free one; shown in the banner and in GET /api/status)")
     serve.add_argument("--no-realtime", action="store_true",
                        help="leave the loop's thread at normal priority and memory unlocked "
                        "(by default labd asks for SCHED_FIFO and mlockall, and says if refused)")
@@ -53,6 +57,7 @@ def _serve(args: argparse.Namespace) -> int:
         settings = Settings.from_environment(profile=args.profile, host=args.host,
                                              port=args.port, viz=not args.no_viz,
                                              viz_port=args.viz_port,
+                                             estop_port=args.estop_port,
                                              realtime=not args.no_realtime)
         from labd.profiles import load_profile
 

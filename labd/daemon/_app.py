@@ -110,6 +110,16 @@ def _snapshot_of(message: dict[str, Any]) -> Snapshot:
     )
 
 
+def _door_url(request: Request, status: dict[str, Any]) -> str | None:
+    """The control process's own e-stop port, as this client reaches the daemon's host."""
+    door = (status.get("control") or {}).get("estop_door") or {}
+    if not door.get("port"):
+        return None
+    host = request.url.hostname or "127.0.0.1"
+    shown = f"[{host}]" if ":" in host else host
+    return f"{request.url.scheme}://{shown}:{door['port']}/api/estop"
+
+
 def _client(request: Request | WebSocket) -> str:
     named = request.headers.get("x-labd-client", "")[:64]
     peer = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
@@ -270,6 +280,7 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
             return JSONResponse(status_code=503, content={
                 "state": "UNAVAILABLE", "detail": link.unavailable_reason()})
         merged["viz_url"] = request.app.state.viz_url
+        merged["estop_url"] = _door_url(request, merged)
         guard = getattr(request.app.state, "guard", None)
         merged["api"] = {"pid": os.getpid(), "websockets": len(hub.clients),
                          "connections": guard.stats() if guard is not None else None,

@@ -34,6 +34,8 @@ from labd.core import (
     unlock_memory,
 )
 from labd.daemon._controllers import ControllerRejected
+from labd.daemon._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
+from labd.daemon._estop_door import EstopDoor
 from labd.daemon._loop import Daemon, SetpointRefused, TransitionRefused
 from labd.daemon._messages import (
     MAX_REQUEST_BYTES,
@@ -43,6 +45,7 @@ from labd.daemon._messages import (
     RunStart,
     SetpointUpdate,
 )
+from labd.daemon._processes import bind_listener
 from labd.daemon._recorder import RecordingError, RunRecorder
 from labd.daemon._settings import Settings
 from labd.daemon._snapshot import Snapshot, finite_json
@@ -113,12 +116,15 @@ class ControlService:
         self.recorder: RunRecorder | None = None
         self._links: set[_Link] = set()
         self._server: asyncio.AbstractServer | None = None
+        self.estop_door: EstopDoor | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._timing: dict[str, Any] = {}
         self._timing_due = 0.0
         self._lost_subscribers = 0
         self._realtime_taken = False
         self._last_edge: tuple[Any, ...] | None = None
+        self._status_every = max(1, round(STATUS_PERIOD_S * profile.loop.rate_hz))
+        self._ticks_to_status = self._status_every
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -137,11 +143,16 @@ class ControlService:
         # or child process is started for a daemon that cannot run.
         recorder = RunRecorder(self.settings.data_dir, clock=daemon_time, exclusive=True,
                                on_failure=failed)
+        door_socket = None
         try:
             await self._claim_socket()
+            door_socket = bind_listener(self.settings.host, self.settings.estop_port,
+                                        "--estop-port", backlog=DOOR_BACKLOG)
             rig = build_rig(self.profile, start_s=loop.time())
             await rig.start()
         except BaseException:
+            if door_socket is not None:
+                door_socket.close()
             recorder.close()
             raise
         daemon = Daemon(self.profile, rig, clock=loop.time)
@@ -167,6 +178,13 @@ class ControlService:
             self._serve_link, path=str(self.socket_path), limit=MAX_REQUEST_BYTES)
         os.chmod(self.socket_path, 0o600)  # the socket can arm the robot: its owner only
 
+        def estop_from_door(client: str) -> dict[str, Any]:
+            return {"state": daemon.estop(client).value,
+                    "vented_monotonic_s": daemon.vented_monotonic_s}
+
+        self.estop_door = EstopDoor(estop_from_door)
+        await self.estop_door.start(door_socket)
+
     def go_realtime(self) -> None:
         """SCHED_FIFO for the calling thread (the loop's) and locked memory, where allowed."""
         priority_problem, memory_problem = raise_thread_priority(), lock_memory()
@@ -181,12 +199,13 @@ class ControlService:
         """Start ticking (after any real-time measures, so the loop's thread has them)."""
         assert self.daemon is not None
         self._tasks.append(asyncio.create_task(self.daemon.run(), name="labd-loop"))
-        self._tasks.append(asyncio.create_task(self._push_status(), name="labd-status"))
 
     async def close(self) -> None:
         """Stop the loop (venting), end any recording, close links, the socket and the rig."""
         if self._server is not None:
             self._server.close()
+        if self.estop_door is not None:
+            self.estop_door.close()
         for link in list(self._links):
             link.writer.close()
         if self.daemon is not None:
@@ -223,6 +242,12 @@ class ControlService:
 
     def publish(self, snapshot: Snapshot) -> None:
         """The loop's subscriber: the snapshot to every subscribed link; never blocks."""
+        self._ticks_to_status -= 1
+        if self._ticks_to_status <= 0:
+            # Right after this tick, far from the next deadline (a timer could fire in the
+            # loop's last stretch before one and make that tick late).
+            self._ticks_to_status = self._status_every
+            asyncio.get_running_loop().call_soon(self._push_status)
         subscribed = [link for link in self._links if link.subscribed]
         if not subscribed:
             return
@@ -248,20 +273,18 @@ class ControlService:
             link.backlogged_since = None
             transport.write(data)
 
-    async def _push_status(self) -> None:
-        while True:
-            await asyncio.sleep(STATUS_PERIOD_S)
-            now = time.monotonic()
-            for link in list(self._links):
-                if link.backlogged_since is not None and now - link.backlogged_since > WEDGED_S:
-                    log.warning("link %s has read nothing for %.1f s: dropped", link.name,
-                                now - link.backlogged_since)
-                    link.writer.transport.abort()
-                    continue
-                if link.subscribed and link.writer.transport.get_write_buffer_size() < (
-                        BACKLOG_BYTES):
-                    with contextlib.suppress(Exception):
-                        link.send({"status": self.status(refresh_timing=True)})
+    def _push_status(self) -> None:
+        now = time.monotonic()
+        for link in list(self._links):
+            if link.backlogged_since is not None and now - link.backlogged_since > WEDGED_S:
+                log.warning("link %s has read nothing for %.1f s: dropped", link.name,
+                            now - link.backlogged_since)
+                link.writer.transport.abort()
+                continue
+            if link.subscribed and link.writer.transport.get_write_buffer_size() < (
+                    BACKLOG_BYTES):
+                with contextlib.suppress(Exception):
+                    link.send({"status": self.status(refresh_timing=True)})
 
     # -- requests -------------------------------------------------------------------------
 
@@ -342,7 +365,8 @@ class ControlService:
         daemon = self.daemon
         assert daemon is not None
         if op == "estop":
-            return {"state": daemon.estop(client).value}
+            return {"state": daemon.estop(client).value,
+                    "vented_monotonic_s": daemon.vented_monotonic_s}
         if op in ("arm", "disarm", "reset_estop"):
             try:
                 return {"state": getattr(daemon, op)(client).value}
@@ -470,7 +494,8 @@ class ControlService:
             "disturbance": disturbance,
             "recording": recording,
             "realtime": self.realtime,
-            "control": {"pid": os.getpid(), "api_links_lost": self._lost_subscribers},
+            "control": {"pid": os.getpid(), "api_links_lost": self._lost_subscribers,
+                        "estop_door": self.estop_door.stats() if self.estop_door else None},
             "version": __version__,
         })
         # Recorder health, saturation, the safety envelope, setpoint warnings (web/js/safety.js).

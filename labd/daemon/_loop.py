@@ -45,6 +45,10 @@ from labd.rig import VENTED, Actuation, Rig, RigSample
 
 log = logging.getLogger("labd.daemon")
 
+# The loop busy-waits only this last stretch before a deadline; before it, it turns the event
+# loop, so a request (an e-stop) waits at most this long plus one tick.
+FINAL_SPIN_S = 0.0002
+
 #: The experiment's gains (Section 4.2: kv = 1, kp = 0.01, km = 20, alpha = 10, n = 3) in SI:
 #: the paper's moments are in N mm, so kv and kp scale by 1e-3; km, alpha, n are pure numbers.
 DEFAULT_CONTROLLER: tuple[str, dict[str, float]] = (
@@ -156,6 +160,7 @@ class Daemon:
         self.latency = RollingStats()
         self.overruns = 0
         self.ticks = 0
+        self.vented_monotonic_s: float | None = None  # the last e-stop's vent
         self.started_s = clock()
         self.last: Snapshot | None = None
         self._command = VENTED
@@ -209,6 +214,9 @@ class Daemon:
     def estop(self, client: str | None = None) -> State:
         """Any state -> ESTOP, venting at once; latched until reset."""
         self._vent_now()
+        # CLOCK_MONOTONIC, comparable across processes on this machine: a client can time
+        # its request to the vent itself, not only to the reply.
+        self.vented_monotonic_s = time.monotonic()
         previous = self.state
         self.state = State.ESTOP
         self._event("estop", {"from": previous.value}, client)
@@ -335,7 +343,6 @@ class Daemon:
         self._u = 0.0
         self._u_applied = 0.0
         self.saturation = None
-        self._u_applied = 0.0
 
     def note_fault(self, reason: str) -> None:
         """Record a fault that happened outside this loop (a restart), without a transition."""
@@ -587,10 +594,14 @@ class Daemon:
         deadline = self.clock() + period
         while not self._stop.is_set():
             remaining = deadline - self.clock()
-            # asyncio wakes up to a millisecond late; sleep short of the deadline, then spin.
+            # asyncio wakes up to a millisecond late; sleep short of the deadline, then turn
+            # the event loop until just before it (an e-stop arriving now is served now, not
+            # after a spin and a tick), then spin.
             if remaining > 0.002:
                 await asyncio.sleep(remaining - 0.002)
             else:
+                await asyncio.sleep(0)
+            while self.clock() < deadline - FINAL_SPIN_S:
                 await asyncio.sleep(0)
             while self.clock() < deadline:
                 pass

@@ -134,8 +134,10 @@ def run_control_process() -> int:
         if settings.realtime:
             service.go_realtime()
         service.start_loop()
+        door = service.estop_door
         _emit({"ready": {"pid": os.getpid(), "socket": str(service.socket_path),
-                         "realtime": service.realtime}}, out)
+                         "realtime": service.realtime,
+                         "estop_port": door.port if door is not None else None}}, out)
         try:
             await stop.wait()
         finally:
@@ -160,7 +162,7 @@ def run_api_process() -> int:
     _raise_open_files_limit()
     try:
         profile = load_profile(config["profile"])
-        listener = _bind(settings.host, settings.port)
+        listener = bind_listener(settings.host, settings.port)
     except (LabdError, OSError) as exc:
         _emit({"error": _one_line(exc)}, out)
         return 1
@@ -231,7 +233,9 @@ def _one_line(exc: BaseException) -> str:
     return text
 
 
-def _bind(host: str, port: int) -> socket.socket:
+def bind_listener(host: str, port: int, option: str = "--port",
+                  backlog: int = 128) -> socket.socket:
+    """A listening TCP socket on ``host:port`` (0 picks a free port); in-use said in words."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -243,9 +247,9 @@ def _bind(host: str, port: int) -> socket.socket:
         sock.close()
         if exc.errno == 98:  # EADDRINUSE
             raise OSError(exc.errno, f"port {port} on {host} is in use "
-                          "(another labd serve? choose one with --port)") from exc
+                          f"(another labd serve? choose one with {option})") from exc
         raise OSError(exc.errno, f"cannot listen on {host}:{port}: {exc.strerror}") from exc
-    sock.listen(128)
+    sock.listen(backlog)
     sock.set_inheritable(True)
     return sock
 
@@ -420,7 +424,11 @@ def _banner(settings: Settings, name: str, tier: str, control: dict[str, Any],
     else:
         loop = "normal priority"
     print(f"labd serve: control process {control.get('pid')} ({loop}); API process "
-          f"{api.get('pid')}; e-stop without the web: labd estop", flush=True)
+          f"{api.get('pid')}", flush=True)
+    door = control.get("estop_port")
+    print("labd serve: e-stop out of the API's reach: POST "
+          f"{_url(settings.host, door)}/api/estop (the control process's own port), or "
+          "labd estop" if door else "labd serve: e-stop without the web: labd estop", flush=True)
     if api.get("viz_url"):
         print(f"labd serve: 3D view {api['viz_url']}", flush=True)
     if settings.token_generated:

@@ -18,6 +18,8 @@ class Settings:
 
     ``token`` guards every write but the e-stop; ``token_generated`` says it was made up at
     start (and must be shown to the user once). ``viz_port`` 0 picks a free port.
+    ``estop_port``: the control process's own e-stop listener (``POST /api/estop`` on the
+    API's host, out of reach of the API's load); 0 picks a free port.
     ``realtime``: run the loop's thread under SCHED_FIFO with memory locked, where the
     process may (``labd serve`` does, unless ``--no-realtime``).
     ``allowed_hosts``: names the API answers to besides loopback and the bound address
@@ -34,6 +36,7 @@ class Settings:
     viz_host: str = "127.0.0.1"
     viz_port: int = 0
     viz: bool = True
+    estop_port: int = 0
     realtime: bool = False
     allowed_hosts: tuple[str, ...] = ()
     allowed_origins: tuple[str, ...] = ()
@@ -41,9 +44,10 @@ class Settings:
     @classmethod
     def from_environment(
         cls, *, profile: str = "sim", host: str = "127.0.0.1", port: int = 8000,
-        viz: bool = True, viz_port: int | None = None, realtime: bool = False,
+        viz: bool = True, viz_port: int | None = None, estop_port: int | None = None,
+        realtime: bool = False,
     ) -> Settings:
-        """Read ``LABD_TOKEN``, ``LABD_DATA_DIR`` and ``LABD_VIZ_PORT``; validate the bind."""
+        """The environment's settings (``LABD_TOKEN``, ``LABD_DATA_DIR``, the ports); checked."""
         token = os.environ.get("LABD_TOKEN", "")
         if not is_loopback(host) and not token:
             raise ConfigError("--host", "",
@@ -53,13 +57,12 @@ class Settings:
             token = secrets.token_urlsafe(24)
         data_dir = Path(os.environ.get("LABD_DATA_DIR", "") or Path.cwd() / "data")
         if viz_port is None:
-            raw = os.environ.get("LABD_VIZ_PORT", "0")
-            try:
-                viz_port = int(raw)
-            except ValueError as exc:
-                raise ConfigError("environment", "LABD_VIZ_PORT", f"not a port: {raw!r}") from exc
+            viz_port = _port("LABD_VIZ_PORT")
+        if estop_port is None:
+            estop_port = _port("LABD_ESTOP_PORT")
         return cls(profile=profile, host=host, port=port, token=token, token_generated=generated,
-                   data_dir=data_dir, viz=viz, viz_port=viz_port, realtime=realtime,
+                   data_dir=data_dir, viz=viz, viz_port=viz_port, estop_port=estop_port,
+                   realtime=realtime,
                    allowed_hosts=_names("LABD_ALLOWED_HOSTS"),
                    allowed_origins=_names("LABD_ALLOWED_ORIGINS"))
 
@@ -77,6 +80,17 @@ class Settings:
         for name in ("allowed_hosts", "allowed_origins"):
             content[name] = tuple(content.get(name, ()))
         return cls(**content)
+
+
+def _port(variable: str) -> int:
+    raw = os.environ.get(variable, "0")
+    try:
+        port = int(raw)
+    except ValueError as exc:
+        raise ConfigError("environment", variable, f"not a port: {raw!r}") from exc
+    if not 0 <= port <= 65535:
+        raise ConfigError("environment", variable, f"not a port: {raw!r}")
+    return port
 
 
 def _names(variable: str) -> tuple[str, ...]:

@@ -6,13 +6,19 @@ test also fails on a JavaScript error or on any request that leaves localhost (`
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import signal
+import socket
 from pathlib import Path
 
 import pytest
 from browser_support import TOKEN, VIEWPORT, Daemon, Requests, wait_until
 from playwright.sync_api import BrowserContext, Page, expect
 from screenshots import screenshot_dir
+
+from labd.daemon._control import control_socket_path
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -127,6 +133,39 @@ def test_estop_button(idle_daemon: Daemon, authed: None, page: Page) -> None:
     wait_state(daemon, "IDLE")
     expect(page.get_by_test_id("state")).to_have_attribute("data-state", "IDLE")
     expect(page.get_by_test_id("estop-reset")).to_be_hidden()
+
+
+def control_status(daemon: Daemon) -> dict:
+    """The control process's status through its socket, with no HTTP (the API may be frozen)."""
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.settimeout(5.0)
+        sock.connect(str(control_socket_path(daemon.data_dir)))
+        sock.sendall(b'{"id": 1, "op": "status"}\n')
+        data = b""
+        while not data.endswith(b"\n"):
+            data += sock.recv(65536)
+    return dict(json.loads(data.split(b"\n", 1)[0])["status"])
+
+
+def test_estop_button_vents_while_the_api_process_is_frozen(idle_daemon: Daemon,
+                                                            page: Page) -> None:
+    daemon = idle_daemon
+    open_dashboard(page, daemon)
+    door = daemon.status()["estop_url"]
+    expect(page.get_by_test_id("estop")).to_have_attribute("data-door", door)  # learnt
+    daemon.http.put("/api/setpoint", json={"theta_rad": 0.3}).raise_for_status()
+    daemon.http.post("/api/arm").raise_for_status()
+    wait_until(lambda: control_status(daemon)["state"] == "RUNNING", 10, "RUNNING")
+    api = daemon.status()["api"]["pid"]
+    os.kill(api, signal.SIGSTOP)  # the web side wedged: its port answers nothing
+    try:
+        page.get_by_test_id("estop").click()
+        status = wait_until(lambda: (s := control_status(daemon))["state"] == "ESTOP" and s,
+                            5, "ESTOP through the control process's own port")
+        assert status["command"]["pressures_bar"] == [0.0, 0.0, 0.0]
+        expect(page.get_by_test_id("state")).to_have_attribute("data-state", "ESTOP")
+    finally:
+        os.kill(api, signal.SIGCONT)
 
 
 def test_a_fault_shows_its_reason_and_stays_until_dismissed(

@@ -79,6 +79,22 @@ def test_labd_estop_vents_through_the_control_socket_while_the_api_is_frozen(ser
     assert status["command"]["pressures_bar"] == [0.0, 0.0, 0.0]
 
 
+def test_the_estop_port_vents_over_http_while_the_api_is_frozen(served) -> None:
+    door_url = served.status()["estop_url"]
+    assert door_url.startswith("http://127.0.0.1:") and door_url.endswith("/api/estop")
+    assert f"POST {door_url}" in served.log()  # the banner says where it is
+    running(served)
+    _, api = pids(served)
+    os.kill(api, signal.SIGSTOP)
+    try:
+        reply = httpx.post(door_url, timeout=5.0)  # a plain HTTP client, no token
+        assert reply.status_code == 200 and reply.json()["state"] == "ESTOP"
+    finally:
+        os.kill(api, signal.SIGCONT)
+    status = wait_for_status(served, lambda s: s["state"] == "ESTOP", 10, "ESTOP")
+    assert status["command"]["pressures_bar"] == [0.0, 0.0, 0.0]
+
+
 def test_labd_estop_says_so_when_no_daemon_serves_the_folder(tmp_path) -> None:
     result = subprocess.run([str(LABD), "estop", "--data-dir", str(tmp_path)],
                             capture_output=True, text=True, timeout=30)

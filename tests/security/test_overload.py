@@ -29,6 +29,15 @@ def estop_answers(daemon: Served) -> None:
     assert daemon.http.post("/api/estop/reset").status_code == 200
 
 
+def door_vents(port: int) -> dict:
+    """POST /api/estop on the control process's own port; its JSON reply."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5.0) as sock:
+        sock.sendall(b"POST /api/estop HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        reply = read_reply(sock)
+    assert reply.startswith(b"HTTP/1.1 200"), reply[:200]
+    return dict(json.loads(reply.partition(b"\r\n\r\n")[2]))
+
+
 def ticks(daemon: Served) -> int:
     return int(daemon.status()["timing"]["ticks"])
 
@@ -59,6 +68,7 @@ def test_silent_connections_at_the_open_file_limit_cannot_lock_out_the_estop(tmp
     resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, 1400), hard))
     with Served(tmp_path / "data", wrapper=("prlimit", "--nofile=1024:1024", "--")) as daemon:
         before = ticks(daemon)
+        door = daemon.status()["control"]["estop_door"]["port"]
         silent = []
         try:
             for _ in range(1100):
@@ -66,6 +76,9 @@ def test_silent_connections_at_the_open_file_limit_cannot_lock_out_the_estop(tmp
                 s.setblocking(False)
                 s.connect_ex(("127.0.0.1", daemon.port))
                 silent.append(s)
+            # The control process's own port is out of the flood's reach altogether.
+            assert door_vents(door)["state"] == "ESTOP"
+            assert daemon.http.post("/api/estop/reset").status_code == 200
             time.sleep(0.5)  # let the server take them all in
             estop_answers(daemon)
             status = daemon.status()

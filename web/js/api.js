@@ -96,10 +96,29 @@ export async function write(method, path, body) {
   return data;
 }
 
-/** E-stop: no token, no dialog, no retry logic in the way. */
-export async function estop() {
-  const resp = await fetch("/api/estop", { method: "POST", cache: "no-store", keepalive: true });
+// The control process's own e-stop port (GET /api/status's estop_url), out of reach of any
+// load on the API's port; learnt from the status while the API answers.
+let estopDoor = null;
+
+export function useEstopDoor(url) {
+  estopDoor = typeof url === "string" && url ? url : null;
+}
+
+async function post(url) {
+  const resp = await fetch(url, { method: "POST", cache: "no-store", keepalive: true });
   const data = await parse(resp);
   if (!resp.ok) throw new ApiError(resp.status, data?.detail ?? data);
   return data;
+}
+
+/** E-stop: no token, no dialog, no retry logic in the way; through both doors at once,
+ * the first answer wins (each vents on arrival; a second e-stop changes nothing). */
+export async function estop() {
+  const attempts = [post("/api/estop")];
+  if (estopDoor) attempts.push(post(estopDoor));
+  try {
+    return await Promise.any(attempts);
+  } catch (err) {
+    throw err.errors?.[0] ?? err;
+  }
 }

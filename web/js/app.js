@@ -227,6 +227,8 @@ async function pollStatus() {
     return;
   }
   view.lastStatus = st;
+  api.useEstopDoor(st.estop_url);
+  $("estop").dataset.door = st.estop_url ?? "";
   if (!view.telemetryUp) telemetry?.kick();
   setState(st.state);
   setMode(st.simulated);
