@@ -16,9 +16,11 @@ RUN --mount=type=cache,target=/root/.cache/pip ./scripts/setup
 ENV LABD_DATA_DIR=/var/lib/labd
 # Run records outlive the container: docker run -v labd-data:/var/lib/labd ...
 VOLUME /var/lib/labd
-EXPOSE 8000
-# Binding beyond loopback needs a token: docker run -e LABD_TOKEN=... -p 8000:8000 labd
+# 8000: the API and dashboard; 8001: the control process's own e-stop port (POST /api/estop).
+EXPOSE 8000 8001
+# Binding beyond loopback needs a token: docker run -e LABD_TOKEN=... -p 8000:8000 -p 8001:8001 labd
 # The loop asks for SCHED_FIFO and locked memory; give it --cap-add SYS_NICE --cap-add IPC_LOCK
 # (without them it runs at normal priority and says so in /api/status).
 # The 3D view binds loopback only (viser has no authentication), so it is off here.
-CMD [".venv/bin/labd", "serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz"]
+CMD [".venv/bin/labd", "serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz", \
+     "--estop-port", "8001"]

@@ -81,7 +81,8 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
     assert set(kinds[:first]) <= {"ARG"} and "COPY" in kinds and "RUN" in kinds
     assert kinds[-1] == "CMD"
     command = json.loads(steps[-1][1])
-    assert command[1:] == ["serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz"]
+    assert command[1:] == ["serve", "--profile", "sim", "--host", "0.0.0.0", "--no-viz",
+                           "--estop-port", "8001"]
 
     host = copy_checkout(tmp_path / "host")
     (host / ".venv" / "bin").mkdir(parents=True)
@@ -125,14 +126,16 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
     assert env.get("LABD_DATA_DIR") in volumes, "run records must live in a VOLUME"
 
     # The CMD as the container runs it; the data folder and port moved into the temp folder.
-    with socket.socket() as s:
+    with socket.socket() as s, socket.socket() as t:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        t.bind(("127.0.0.1", 0))
+        port, estop_port = s.getsockname()[1], t.getsockname()[1]
     data_dir = tmp_path / "volume"
     log = tmp_path / "cmd.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [str(workdir / command[0]), *command[1:], "--port", str(port), "--no-realtime"],
+            [str(workdir / command[0]), *command[1:], "--port", str(port),
+             "--estop-port", str(estop_port), "--no-realtime"],
             cwd=workdir, stdout=out, stderr=subprocess.STDOUT,
             env={**env, "LABD_DATA_DIR": str(data_dir), "LABD_TOKEN": "docker-token"})
     try:
