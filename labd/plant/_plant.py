@@ -72,15 +72,29 @@ class Plant:
         self._t = float(t0)
         self._stiffness_block = chain.stiffness * np.eye(chain.n)
         self._damping_block = chain.damping * np.eye(chain.n)
-        self._qdot = derivative(chain, self._q, self._p, 0.0, self.disturbance, self._t).qdot
+        self._qdot: Vector | None = None  # M(q)^-1 p, computed when first asked for
         self.rhs_evaluations = 0
+        #: ``rodas3``: a step ending with a joint bent further [rad] raises FloatingPointError.
+        self.joint_limit_rad = math.inf
         if integrator == "rodas3":
             kernel.warm()
+            n = chain.n
             self._kernel_chain = chain_arrays(chain)
             self._kernel_h = kernel.FIRST_STEP_S
-            inertia = float(np.mean(np.diag(mass_matrix(chain, np.zeros(chain.n)))))
-            self._kernel_atol = np.full(2 * chain.n + 1, atol)
-            self._kernel_atol[chain.n : 2 * chain.n] *= inertia
+            inertia = float(np.mean(np.diag(mass_matrix(chain, np.zeros(n)))))
+            self._kernel_atol = np.full(2 * n + 1, atol)
+            self._kernel_atol[n : 2 * n] *= inertia
+            # Built once and reused: the sim rig calls the kernel every tick.
+            self._ipar = np.zeros(kernel.IPAR_SIZE, dtype=np.int64)
+            self._fpar = np.zeros(kernel.FPAR_SIZE)
+            self._ipar[kernel.I_N] = n
+            self._fpar[kernel.F_K], self._fpar[kernel.F_D] = chain.stiffness, chain.damping
+            self._fpar[kernel.F_LOWER], self._fpar[kernel.F_UPPER] = -math.inf, math.inf
+            self._kernel_disturbance()
+            self._y_lagged = np.empty(2 * n + 1)
+            self._y_held = self._y_lagged[: 2 * n]
+            self._atol_held = self._kernel_atol[: 2 * n]
+            self._grid = np.zeros(2)
 
     @property
     def t(self) -> float:
@@ -100,7 +114,13 @@ class Plant:
     @property
     def qdot(self) -> Vector:
         """Joint rates [rad/s], shape (n,) (a copy)."""
-        return self._qdot.copy()
+        return self._rates().copy()
+
+    def _rates(self) -> Vector:
+        if self._qdot is None:
+            M = mass_matrix(self.chain, self._q)
+            self._qdot = np.linalg.solve(M, self._p).astype(np.float64)
+        return self._qdot
 
     @property
     def theta(self) -> float:
@@ -110,7 +130,7 @@ class Plant:
     @property
     def theta_dot(self) -> float:
         """Tip rotation rate [rad/s]."""
-        return float(self._qdot.sum())
+        return float(self._rates().sum())
 
     def tip(self) -> tuple[float, float]:
         """Tip position (x, y) [m] in the bending plane."""
@@ -126,6 +146,13 @@ class Plant:
     def set_disturbance(self, disturbance: Disturbance) -> None:
         """Replace the disturbance (takes effect from its own onset time)."""
         self.disturbance = disturbance
+        if self.integrator == "rodas3":
+            self._kernel_disturbance()
+
+    def _kernel_disturbance(self) -> None:
+        self._ipar[kernel.I_DISTURBANCE] = _KERNEL_DISTURBANCES[self.disturbance.kind]
+        self._fpar[kernel.F_D0] = self.disturbance.d0
+        self._fpar[kernel.F_ONSET] = self.disturbance.onset_s
 
     def step(self, u: float, dt: float) -> None:
         """Advance ``dt`` seconds holding the input at ``u`` (zero-order hold)."""
@@ -150,42 +177,41 @@ class Plant:
         if not all(math.isfinite(v) for v in values) or dt <= 0 or lag_s <= 0:
             raise ValueError(f"step_lagged needs finite inputs, dt > 0 and lag_s > 0, got {values}")
         t_end = self._t + dt
-        onset = self.disturbance.onset_s
-        u = u_start
-        if self.disturbance.kind != "none" and self._t < onset < t_end:
-            u = self._kernel_advance(kernel.LAW_LAGGED, u, u_target, lag_s, onset)
-        u = self._kernel_advance(kernel.LAW_LAGGED, u, u_target, lag_s, t_end)
+        # The kernel lands a step on the disturbance's onset by itself.
+        u = self._kernel_advance(kernel.LAW_LAGGED, u_start, u_target, lag_s, t_end)
         self._t = t_end
-        self._qdot = derivative(self.chain, self._q, self._p, u, self.disturbance, t_end).qdot
         return u
 
     def _kernel_advance(
         self, law: int, u_start: float, u_target: float, lag_s: float, t_end: float
     ) -> float:
         n = self.chain.n
-        ipar = np.zeros(kernel.IPAR_SIZE, dtype=np.int64)
-        fpar = np.zeros(kernel.FPAR_SIZE)
-        ipar[kernel.I_N], ipar[kernel.I_LAW] = n, law
-        ipar[kernel.I_DISTURBANCE] = _KERNEL_DISTURBANCES[self.disturbance.kind]
-        fpar[kernel.F_K], fpar[kernel.F_D] = self.chain.stiffness, self.chain.damping
-        fpar[kernel.F_D0], fpar[kernel.F_ONSET] = self.disturbance.d0, self.disturbance.onset_s
-        fpar[kernel.F_LOWER], fpar[kernel.F_UPPER] = -math.inf, math.inf
+        self._ipar[kernel.I_LAW] = law
+        fpar = self._fpar
         fpar[kernel.F_U], fpar[kernel.F_LAG] = u_target, lag_s
-        y0 = np.concatenate([self._q, self._p, [u_start]])
-        if law == kernel.LAW_CONSTANT:
-            y0 = y0[: 2 * n]
+        lagged = law == kernel.LAW_LAGGED
+        y0 = self._y_lagged if lagged else self._y_held
+        y0[:n], y0[n : 2 * n] = self._q, self._p
+        if lagged:
+            y0[2 * n] = u_start
+        self._grid[0], self._grid[1] = self._t, t_end
         coupling, lengths, arm = self._kernel_chain
         Y, _, reached, status, _, evaluations, _, _, h = kernel.integrate(
-            coupling, lengths, arm, ipar, fpar, y0, np.array([self._t, t_end]), self.rtol,
-            self._kernel_atol[: y0.size], max(self.max_step_s, t_end - self._t), math.inf,
-            math.inf, math.inf, 1_000_000, self._kernel_h,
+            coupling, lengths, arm, self._ipar, fpar, y0, self._grid, self.rtol,
+            self._kernel_atol if lagged else self._atol_held,
+            max(self.max_step_s, t_end - self._t), self.joint_limit_rad, math.inf, math.inf,
+            1_000_000, self._kernel_h,
         )
         self.rhs_evaluations += int(evaluations)
         if status != kernel.STATUS_OK or reached != 1:
-            raise FloatingPointError(f"the plant's integration failed (status {status})")
+            what = ("a joint went past its limit" if status == kernel.STATUS_JOINT
+                    else f"status {status}")
+            raise FloatingPointError(f"the plant's integration failed ({what})")
         self._kernel_h = float(h)
-        self._q, self._p = Y[1, :n].copy(), Y[1, n : 2 * n].copy()
-        return float(Y[1, 2 * n]) if law == kernel.LAW_LAGGED else u_target
+        # Views of the kernel's fresh output row: nothing else holds it.
+        self._q, self._p = Y[1, :n], Y[1, n : 2 * n]
+        self._qdot = None
+        return float(Y[1, 2 * n]) if lagged else u_target
 
     def _advance(self, u: float, t_end: float) -> None:
         if self.integrator == "rodas3":
@@ -211,7 +237,7 @@ class Plant:
         else:
             self._advance_scipy(u, t_end)
         self._t = t_end
-        self._qdot = derivative(self.chain, self._q, self._p, u, self.disturbance, t_end).qdot
+        self._qdot = None
 
     def _advance_scipy(self, u: float, t_end: float) -> None:
         n = self.chain.n

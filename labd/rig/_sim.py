@@ -26,7 +26,9 @@ _MAX_CATCH_UP_S = 0.1
 def _plant(chain: Chain, disturbance: Disturbance | None) -> Plant:
     # rtol 1e-3: theta within about 2e-6 rad of a tight solve, a thousandth of the tracker's
     # noise, at a fifth of the cost of rtol 1e-6 (the tip link's light mode is resolved).
-    return Plant(chain, disturbance, integrator="rodas3", max_step_s=0.05, rtol=1e-3, atol=1e-5)
+    plant = Plant(chain, disturbance, integrator="rodas3", max_step_s=0.05, rtol=1e-3, atol=1e-5)
+    plant.joint_limit_rad = _MAX_JOINT_RAD  # the kernel stops there, checked with no numpy
+    return plant
 
 
 class SimRig(Rig):
@@ -57,6 +59,9 @@ class SimRig(Rig):
         self.lag_s = regulator_lag_s
         self.noise_rad = math.radians(noise_deg_rms)
         self.plane = bending_plane_rad
+        # (1) projected on the plane is linear in the pressures: u = this . P [N m].
+        self._moment_per_bar = np.array(
+            [planar_moment(np.eye(3)[i], moment_per_bar_n_m, bending_plane_rad) for i in range(3)])
         self._rng = np.random.default_rng(seed)
         self._target = np.zeros(3)
         self._pressures = np.zeros(3)
@@ -85,18 +90,18 @@ class SimRig(Rig):
         if span <= 0:
             return
         try:
-            with np.errstate(all="ignore"):  # divergence is checked below, not warned about
-                if self.lag_s > 0:
-                    # (1) is linear in the pressures, so the moment relaxes with their lag.
-                    u_now = planar_moment(self._pressures, self.c, self.plane)
-                    u_target = planar_moment(self._target, self.c, self.plane)
-                    self.plant.step_lagged(u_now, u_target, self.lag_s, span)
-                    decay = math.exp(-span / self.lag_s)
-                    self._pressures = self._target + (self._pressures - self._target) * decay
-                else:
-                    self._pressures = self._target.copy()
-                    self.plant.step(planar_moment(self._pressures, self.c, self.plane), span)
-            diverged = self._out_of_range()
+            if self.lag_s > 0:
+                # (1) is linear in the pressures, so the moment relaxes with their lag.
+                u_now = float(self._moment_per_bar @ self._pressures)
+                u_target = float(self._moment_per_bar @ self._target)
+                self.plant.step_lagged(u_now, u_target, self.lag_s, span)
+                decay = math.exp(-span / self.lag_s)
+                self._pressures = self._target + (self._pressures - self._target) * decay
+            else:
+                self._pressures = self._target.copy()
+                self.plant.step(float(self._moment_per_bar @ self._pressures), span)
+            # The kernel refuses non-finite states and joints past _MAX_JOINT_RAD.
+            diverged = False
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             diverged = True
         if diverged:

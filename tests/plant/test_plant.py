@@ -94,3 +94,18 @@ def test_a_lagged_input_is_integrated_with_the_plant() -> None:
     np.testing.assert_allclose(lagged.q, reference.q, atol=2e-4)
     with pytest.raises(ValueError, match="rodas3"):
         Plant(PAPER).step_lagged(0.0, 1.0, lag, 0.025)
+
+
+def test_a_lagged_step_across_the_disturbance_onset_integrates_each_part_once() -> None:
+    # The onset falls inside a tick: the lagged step must not go over [t, onset] twice.
+    force = Disturbance("tip_force", -10.0, onset_s=0.2625)
+    lagged = Plant(PAPER, force, integrator="rodas3", rtol=1e-8, atol=1e-11)
+    reference = Plant(PAPER, force, integrator="radau", rtol=1e-9, atol=1e-12)
+    u, held, lag, target = 0.0, 0.0, 0.05, 1.5
+    for _ in range(16):
+        u = lagged.step_lagged(u, target, lag, 0.025)
+        for _ in range(50):
+            held = target + (held - target) * np.exp(-0.0005 / lag)
+            reference.step(target + (held - target) * np.exp(0.00025 / lag), 0.0005)
+    assert lagged.t == pytest.approx(reference.t)
+    np.testing.assert_allclose(lagged.q, reference.q, atol=2e-4)
