@@ -11,9 +11,18 @@ from labd.control._energy_shaping import (
 from labd.control._estimators import StructuredEstimator, UnstructuredEstimator
 from labd.control._linear import LoopAnalysis, analyse_loop, law_jacobians
 from labd.control._pid import PIDController
-from labd.control._stability import StabilityCheck, check_stability
+from labd.control._stability import (
+    N_MM_PER_N_M,
+    PaperGains,
+    StabilityCheck,
+    check_stability,
+    corollary_1_window,
+    proposition_2_bound,
+    proposition_3_bound,
+)
 
 __all__ = [
+    "N_MM_PER_N_M",
     "CompactController",
     "ControlOutput",
     "Controller",
@@ -22,12 +31,16 @@ __all__ = [
     "LoopAnalysis",
     "OutputLimits",
     "PIDController",
+    "PaperGains",
     "ShapingKind",
     "StabilityCheck",
     "StructuredEstimator",
     "UnstructuredEstimator",
     "analyse_loop",
     "check_stability",
+    "corollary_1_window",
     "law_jacobians",
+    "proposition_2_bound",
+    "proposition_3_bound",
     "shaping_term",
 ]

@@ -132,10 +132,9 @@ def stability_warnings(
     if kind != "pid":
         arguments = {k: gains[k] for k in ("kv", "kp", "km", "alpha", "gamma")}
         n = int(gains.get("n", chain.n))
-        # The paper evaluates (35) with D0 in N mm s/rad and mT in kg (its 1 < alpha < 21 for
-        # D0 = 0.03 and mT = 1.5 g holds only so); labd's profiles are SI.
-        D0 = chain.damping * 1e3 if kind == "compact" else chain.damping
-        checks = check_stability(kind, k=chain.stiffness, D0=D0, n=n, mT=mass_kg, **arguments)
+        # SI in, evaluated in the paper's units (N mm) by check_stability, for every law.
+        checks = check_stability(kind, k=chain.stiffness, D0=chain.damping, n=n, mT=mass_kg,
+                                 **arguments)
         warnings += [f"{c.condition}: {c.explanation}" for c in checks if not c.holds]
     if loop is not None and not controller.needs_full_state:
         analysis = analyse_loop(controller, loop.chain, theta_d, period_s=loop.period_s,

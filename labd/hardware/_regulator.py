@@ -92,11 +92,16 @@ class RegulatorCalibration:
     def volts(self, pressures_bar: Sequence[float] | Vector) -> Vector:
         """Output voltages [V], shape (3,), for chamber pressures ``(P0, P1, P2)`` [bar]."""
         pressures = np.asarray(pressures_bar, dtype=np.float64).reshape(3)
-        out = np.array([ch.volts(float(p)) for ch, p in zip(self.channels, pressures, strict=True)])
-        if np.any(out > self.full_scale_v):
-            raise ValueError(
-                f"pressures {pressures} bar need {out} V, beyond full scale {self.full_scale_v} V"
-            )
+        return np.array(self.volts_of(float(pressures[0]), float(pressures[1]),
+                                      float(pressures[2])))
+
+    def volts_of(self, p0: float, p1: float, p2: float) -> tuple[float, float, float]:
+        """``volts`` on three floats, with no numpy (the sim rig's every tick)."""
+        a, b, c = self.channels
+        out = (a.volts(p0), b.volts(p1), c.volts(p2))
+        if max(out) > self.full_scale_v:
+            raise ValueError(f"pressures {[p0, p1, p2]} bar need {list(out)} V, beyond full "
+                             f"scale {self.full_scale_v} V")
         return out
 
     def pressures_bar(self, volts: Sequence[float] | Vector) -> Vector:

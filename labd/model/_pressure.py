@@ -111,15 +111,23 @@ def chamber_pressures(u: float, phi: float, c: float) -> Vector:
     the calibration. One chamber is vented (exactly 0) and none is negative. A negative
     ``u`` bends towards ``phi + pi`` (the controller's moment may change sign transiently).
     """
+    return np.array(_chamber_pressures(u, phi, c))
+
+
+def _chamber_pressures(u: float, phi: float, c: float) -> tuple[float, float, float]:
+    # On three floats, not arrays: the loop calls it every tick, when numpy's many small
+    # calls cost most (its caches cold after other processes ran).
     _check_calibration(c)
     if not (math.isfinite(u) and math.isfinite(phi)):
         raise ValueError(f"u and phi must be finite, got u = {u}, phi = {phi}")
-    b = (u / c) * np.array([math.cos(phi), math.sin(phi)])
-    zero_mean = (2.0 / 3.0) * (CHAMBER_DIRECTIONS @ b)
-    pressures = zero_mean - zero_mean.min()
-    # The vented chamber is exactly 0, not a rounding residue of order 1e-17.
-    pressures[np.argmin(pressures)] = 0.0
-    return np.asarray(pressures, dtype=np.float64)
+    bx, by = (u / c) * math.cos(phi), (u / c) * math.sin(phi)
+    # (2/3) e_i . b: the zero-mean solution.
+    z0 = (2.0 / 3.0) * -bx
+    z1 = (2.0 / 3.0) * (0.5 * bx + (_SQRT3 / 2) * by)
+    z2 = (2.0 / 3.0) * (0.5 * bx - (_SQRT3 / 2) * by)
+    low = min(z0, z1, z2)
+    # The vented chamber is exactly 0 (z - z), not a rounding residue of order 1e-17.
+    return z0 - low, z1 - low, z2 - low
 
 
 def limit_pressures(pressures_bar: Vector, limits: ChamberLimits) -> PressureCommand:
@@ -129,23 +137,28 @@ def limit_pressures(pressures_bar: Vector, limits: ChamberLimits) -> PressureCom
     same factor: the bending vector shrinks but keeps its direction ``phi``, so saturation
     weakens the moment instead of turning the robot. Non-finite input raises ValueError.
     """
-    p = np.asarray(pressures_bar, dtype=np.float64).reshape(3).copy()
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"pressures must be finite, got {p}")
-    clamped = bool(np.any(p < 0))
-    p = np.maximum(p, 0.0)
-    limit = np.asarray(limits.max_bar, dtype=np.float64)
-    over = p > limit
-    if np.any(over):
+    p = np.asarray(pressures_bar, dtype=np.float64).reshape(3)
+    return _limit_pressures(float(p[0]), float(p[1]), float(p[2]), limits)
+
+
+def _limit_pressures(p0: float, p1: float, p2: float, limits: ChamberLimits) -> PressureCommand:
+    if not (math.isfinite(p0) and math.isfinite(p1) and math.isfinite(p2)):
+        raise ValueError(f"pressures must be finite, got {np.array([p0, p1, p2])}")
+    clamped = p0 < 0 or p1 < 0 or p2 < 0
+    p0, p1, p2 = max(p0, 0.0), max(p1, 0.0), max(p2, 0.0)
+    m0, m1, m2 = limits.max_bar
+    ratios = [m / p for p, m in ((p0, m0), (p1, m1), (p2, m2)) if p > m]
+    if ratios:
         clamped = True
-        p *= float(np.min(limit[over] / p[over]))
-        p = np.minimum(p, limit)  # the scaled chamber lands on its limit, not 1 ulp above
-    return PressureCommand(pressures_bar=p, clamped=clamped)
+        scale = min(ratios)
+        # The scaled chamber lands on its limit, not 1 ulp above.
+        p0, p1, p2 = min(p0 * scale, m0), min(p1 * scale, m1), min(p2 * scale, m2)
+    return PressureCommand(pressures_bar=np.array([p0, p1, p2]), clamped=clamped)
 
 
 def pressures_for_moment(u: float, phi: float, c: float, limits: ChamberLimits) -> PressureCommand:
     """Tick step 4: the minimum-pressure inverse of (1), then the chamber limits."""
-    return limit_pressures(chamber_pressures(u, phi, c), limits)
+    return _limit_pressures(*_chamber_pressures(u, phi, c), limits)
 
 
 def planar_moment(pressures_bar: Vector, c: float, plane_rad: float) -> float:
@@ -154,5 +167,9 @@ def planar_moment(pressures_bar: Vector, c: float, plane_rad: float) -> float:
     The rigid-link plant bends in one plane; the part of ``b`` across that plane is dropped.
     Negative when the chambers bend the robot the other way.
     """
-    b = bending_vector(pressures_bar, c)
-    return float(b[0] * math.cos(plane_rad) + b[1] * math.sin(plane_rad))
+    _check_calibration(c)
+    p = np.asarray(pressures_bar, dtype=np.float64).reshape(3)
+    p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
+    bx = c * (-p0 + 0.5 * p1 + 0.5 * p2)
+    by = c * ((_SQRT3 / 2) * p1 - (_SQRT3 / 2) * p2)
+    return bx * math.cos(plane_rad) + by * math.sin(plane_rad)

@@ -508,12 +508,42 @@ def integrate(
     return Y, R, reached, status, t_status, evaluations, accepted, rejected, h
 
 
+@_compiled
+def advance(
+    coupling: Matrix, lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector,
+    y: Vector, t0: float, t1: float, u_target: float, lag: float, rtol: float, atol: Vector,
+    max_step: float, joint_limit: float, h0: float,
+) -> tuple[int, float, int, float]:
+    """One stretch of an open-loop input, ``y`` advanced in place: the sim rig's tick.
+
+    The law is ``ipar[I_LAW]`` (LAW_CONSTANT, ``y = [q, p]``, or LAW_LAGGED, ``y = [q, p, u]``
+    with ``u`` relaxing to ``u_target`` with time constant ``lag``). One compiled call, so a
+    tick runs no numpy from Python. Returns ``(status, h, evaluations, theta)``; ``y`` is
+    left as it was unless the status is STATUS_OK.
+    """
+    fpar[F_U] = u_target
+    fpar[F_LAG] = lag
+    grid = np.empty(2)
+    grid[0] = t0
+    grid[1] = t1
+    Y, _, reached, status, _, evaluations, _, _, h = integrate(
+        coupling, lengths, arm, ipar, fpar, y, grid, rtol, atol, max_step, joint_limit,
+        np.inf, np.inf, 1_000_000, h0)
+    theta = np.nan
+    if status == STATUS_OK and reached == 1:
+        y[:] = Y[1]
+        theta = np.sum(y[: ipar[I_N]])
+    elif status == STATUS_OK:
+        status = STATUS_NOT_FINITE
+    return status, h, evaluations, theta
+
+
 #: The first step of a fresh run [s].
 FIRST_STEP_S = 1e-5
 
 
 def warm() -> None:
-    """Compile (once after a clone) or load ``integrate`` now rather than at first use.
+    """Compile (once after a clone) or load ``integrate`` and ``advance`` now, not at first use.
 
     A one-sample call with the argument types every caller uses, so no caller pays it later.
     """
@@ -523,3 +553,6 @@ def warm() -> None:
     integrate(np.ones((n, n)), np.ones(n), np.ones(n), ipar, np.zeros(FPAR_SIZE),
               np.zeros(2 * n), np.zeros(1), 1e-6, np.full(2 * n, 1e-9), 0.1, 10.0, 10.0, 0.1,
               10, FIRST_STEP_S)
+    advance(np.ones((n, n)), np.ones(n), np.ones(n), ipar, np.zeros(FPAR_SIZE),
+            np.zeros(2 * n), 0.0, 0.0, 0.0, 1.0, 1e-6, np.full(2 * n, 1e-9), 0.1, 10.0,
+            FIRST_STEP_S)

@@ -91,10 +91,13 @@ class Plant:
             self._fpar[kernel.F_K], self._fpar[kernel.F_D] = chain.stiffness, chain.damping
             self._fpar[kernel.F_LOWER], self._fpar[kernel.F_UPPER] = -math.inf, math.inf
             self._kernel_disturbance()
-            self._y_lagged = np.empty(2 * n + 1)
-            self._y_held = self._y_lagged[: 2 * n]
+            # The state lives in one array the kernel advances in place; q and p view it.
+            self._y = np.zeros(2 * n + 1)
+            self._y[:n], self._y[n : 2 * n] = self._q, self._p
+            self._q, self._p = self._y[:n], self._y[n : 2 * n]
+            self._y_held = self._y[: 2 * n]
             self._atol_held = self._kernel_atol[: 2 * n]
-            self._grid = np.zeros(2)
+        self._theta: float | None = None  # sum q, once asked for or given by the kernel
 
     @property
     def t(self) -> float:
@@ -125,7 +128,9 @@ class Plant:
     @property
     def theta(self) -> float:
         """Tip rotation ``sum q`` [rad]."""
-        return float(self._q.sum())
+        if self._theta is None:
+            self._theta = float(self._q.sum())
+        return self._theta
 
     @property
     def theta_dot(self) -> float:
@@ -173,50 +178,45 @@ class Plant:
         """
         if self.integrator != "rodas3":
             raise ValueError("step_lagged needs the rodas3 integrator")
-        values = (u_start, u_target, lag_s, dt)
-        if not all(math.isfinite(v) for v in values) or dt <= 0 or lag_s <= 0:
+        if not (math.isfinite(u_start) and math.isfinite(u_target) and math.isfinite(lag_s)
+                and math.isfinite(dt) and dt > 0 and lag_s > 0):
+            values = (u_start, u_target, lag_s, dt)
             raise ValueError(f"step_lagged needs finite inputs, dt > 0 and lag_s > 0, got {values}")
-        t_end = self._t + dt
         # The kernel lands a step on the disturbance's onset by itself.
-        u = self._kernel_advance(kernel.LAW_LAGGED, u_start, u_target, lag_s, t_end)
-        self._t = t_end
-        return u
+        self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED
+        self._y[2 * self.chain.n] = u_start
+        t_end = self._t + dt
+        self._kernel_call(self._y, self._kernel_atol, t_end, u_target, lag_s)
+        return float(self._y[2 * self.chain.n])
 
-    def _kernel_advance(
-        self, law: int, u_start: float, u_target: float, lag_s: float, t_end: float
-    ) -> float:
-        n = self.chain.n
-        self._ipar[kernel.I_LAW] = law
-        fpar = self._fpar
-        fpar[kernel.F_U], fpar[kernel.F_LAG] = u_target, lag_s
-        lagged = law == kernel.LAW_LAGGED
-        y0 = self._y_lagged if lagged else self._y_held
-        y0[:n], y0[n : 2 * n] = self._q, self._p
-        if lagged:
-            y0[2 * n] = u_start
-        self._grid[0], self._grid[1] = self._t, t_end
+    def _kernel_call(
+        self, y: Vector, atol: Vector, t_end: float, u_target: float, lag_s: float
+    ) -> None:
+        # One compiled call a tick and as little Python around it as can be: the sim rig's
+        # loop runs it with its caches cold (other processes ran in between), where every
+        # numpy or Python call costs tens of microseconds.
         coupling, lengths, arm = self._kernel_chain
-        Y, _, reached, status, _, evaluations, _, _, h = kernel.integrate(
-            coupling, lengths, arm, self._ipar, fpar, y0, self._grid, self.rtol,
-            self._kernel_atol if lagged else self._atol_held,
-            max(self.max_step_s, t_end - self._t), self.joint_limit_rad, math.inf, math.inf,
-            1_000_000, self._kernel_h,
+        status, h, evaluations, theta = kernel.advance(
+            coupling, lengths, arm, self._ipar, self._fpar, y, self._t, t_end, u_target, lag_s,
+            self.rtol, atol, max(self.max_step_s, t_end - self._t), self.joint_limit_rad,
+            self._kernel_h,
         )
-        self.rhs_evaluations += int(evaluations)
-        if status != kernel.STATUS_OK or reached != 1:
+        self.rhs_evaluations += evaluations
+        if status != kernel.STATUS_OK:
             what = ("a joint went past its limit" if status == kernel.STATUS_JOINT
                     else f"status {status}")
             raise FloatingPointError(f"the plant's integration failed ({what})")
-        self._kernel_h = float(h)
-        # Views of the kernel's fresh output row: nothing else holds it.
-        self._q, self._p = Y[1, :n], Y[1, n : 2 * n]
+        self._t = t_end
+        self._kernel_h = h
+        self._theta = theta
         self._qdot = None
-        return float(Y[1, 2 * n]) if lagged else u_target
 
     def _advance(self, u: float, t_end: float) -> None:
         if self.integrator == "rodas3":
-            self._kernel_advance(kernel.LAW_CONSTANT, u, u, 1.0, t_end)
-        elif self.integrator == "ros2":
+            self._ipar[kernel.I_LAW] = kernel.LAW_CONSTANT
+            self._kernel_call(self._y_held, self._atol_held, t_end, u, 1.0)
+            return
+        if self.integrator == "ros2":
             span = t_end - self._t
             steps = max(1, math.ceil(span / self.max_step_s - 1e-9))
             h = span / steps
@@ -238,6 +238,7 @@ class Plant:
             self._advance_scipy(u, t_end)
         self._t = t_end
         self._qdot = None
+        self._theta = None
 
     def _advance_scipy(self, u: float, t_end: float) -> None:
         n = self.chain.n

@@ -24,9 +24,10 @@ _MAX_CATCH_UP_S = 0.1
 
 
 def _plant(chain: Chain, disturbance: Disturbance | None) -> Plant:
-    # rtol 1e-3: theta within about 2e-6 rad of a tight solve, a thousandth of the tracker's
-    # noise, at a fifth of the cost of rtol 1e-6 (the tip link's light mode is resolved).
-    plant = Plant(chain, disturbance, integrator="rodas3", max_step_s=0.05, rtol=1e-3, atol=1e-5)
+    # rtol 3e-3: theta within 1.7e-4 rad of a tight solve (rtol 1e-9) over 20 s of a law's
+    # steps and sines, a twentieth of the tracker's noise, in 36 right-hand sides a tick
+    # (rtol 1e-3: 9e-5 rad, 62; 1e-2: 2.7e-3 rad, too near the noise).
+    plant = Plant(chain, disturbance, integrator="rodas3", max_step_s=0.05, rtol=3e-3, atol=3e-5)
     plant.joint_limit_rad = _MAX_JOINT_RAD  # the kernel stops there, checked with no numpy
     return plant
 
@@ -60,11 +61,14 @@ class SimRig(Rig):
         self.noise_rad = math.radians(noise_deg_rms)
         self.plane = bending_plane_rad
         # (1) projected on the plane is linear in the pressures: u = this . P [N m].
-        self._moment_per_bar = np.array(
-            [planar_moment(np.eye(3)[i], moment_per_bar_n_m, bending_plane_rad) for i in range(3)])
+        m0, m1, m2 = (planar_moment(np.eye(3)[i], moment_per_bar_n_m, bending_plane_rad)
+                      for i in range(3))
+        self._moment_per_bar = (m0, m1, m2)
         self._rng = np.random.default_rng(seed)
-        self._target = np.zeros(3)
-        self._pressures = np.zeros(3)
+        self._noise: list[float] = []  # drawn in blocks, taken one a tick
+        # Plain floats, not arrays: the tick's arithmetic on three numbers runs no numpy.
+        self._target = (0.0, 0.0, 0.0)
+        self._pressures = (0.0, 0.0, 0.0)
         self._last_s = start_s
         self._started_s = start_s
         self._sample: RigSample | None = None
@@ -74,7 +78,7 @@ class SimRig(Rig):
     @property
     def pressures_bar(self) -> Vector:
         """The chambers' present pressures [bar] (behind the command by the lag)."""
-        return self._pressures.copy()
+        return np.array(self._pressures)
 
     def plant_time_s(self, now_s: float) -> float:
         """The loop clock reading ``now_s`` in plant time (the plant starts at 0)."""
@@ -89,17 +93,20 @@ class SimRig(Rig):
         span = min(now_s - self._last_s, _MAX_CATCH_UP_S)
         if span <= 0:
             return
+        m0, m1, m2 = self._moment_per_bar
+        p0, p1, p2 = self._pressures
+        g0, g1, g2 = self._target
         try:
             if self.lag_s > 0:
                 # (1) is linear in the pressures, so the moment relaxes with their lag.
-                u_now = float(self._moment_per_bar @ self._pressures)
-                u_target = float(self._moment_per_bar @ self._target)
-                self.plant.step_lagged(u_now, u_target, self.lag_s, span)
+                self.plant.step_lagged(m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2,
+                                       self.lag_s, span)
                 decay = math.exp(-span / self.lag_s)
-                self._pressures = self._target + (self._pressures - self._target) * decay
+                self._pressures = (g0 + (p0 - g0) * decay, g1 + (p1 - g1) * decay,
+                                   g2 + (p2 - g2) * decay)
             else:
-                self._pressures = self._target.copy()
-                self.plant.step(float(self._moment_per_bar @ self._pressures), span)
+                self._pressures = self._target
+                self.plant.step(m0 * g0 + m1 * g1 + m2 * g2, span)
             # The kernel refuses non-finite states and joints past _MAX_JOINT_RAD.
             diverged = False
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
@@ -114,7 +121,12 @@ class SimRig(Rig):
         self._measure(now_s)
 
     def _measure(self, now_s: float) -> None:
-        noise = float(self._rng.normal(0.0, self.noise_rad)) if self.noise_rad > 0 else 0.0
+        noise = 0.0
+        if self.noise_rad > 0:
+            if not self._noise:
+                # The same numbers as one draw a tick, a block at a time.
+                self._noise = self._rng.normal(0.0, self.noise_rad, 256).tolist()[::-1]
+            noise = self._noise.pop()
         self._sample = RigSample(
             received_s=now_s, theta=self.plant.theta + noise, phi=self.plane,
             q=self.plant.q, p=self.plant.p,
@@ -141,10 +153,13 @@ class SimRig(Rig):
 
     def actuate(self, pressures_bar: Vector) -> Actuation:
         """Set the regulators' targets."""
-        self._target = np.clip(np.asarray(pressures_bar, dtype=np.float64), 0.0, None)
-        return Actuation(as_triple(self._target), as_triple(self.regulators.volts(self._target)))
+        a, b, c = as_triple(pressures_bar)
+        target = (max(a, 0.0), max(b, 0.0), max(c, 0.0))  # NaN is left for volts to refuse
+        volts = self.regulators.volts_of(*target)
+        self._target = target
+        return Actuation(target, volts)
 
     def vent(self) -> Actuation:
         """Targets to zero; the chambers empty with the regulators' lag."""
-        self._target = np.zeros(3)
+        self._target = (0.0, 0.0, 0.0)
         return VENTED

@@ -37,8 +37,8 @@ def paper_verdict(scenario: Scenario) -> tuple[bool | None, str]:
     """Whether the paper's conditions (Props 2, 3, Corollary 1) hold for these gains.
 
     ``None`` for the PID, for which the paper states none. Uses the controller's own belief
-    of k and D0 (that is what the conditions are about) and, like the daemon's warnings,
-    evaluates (35) with D0 in N mm s/rad, the units in which the paper's 1 < alpha < 21 holds.
+    of k and D0 (that is what the conditions are about); ``check_stability`` takes SI and,
+    like the daemon's warnings, evaluates every condition in the paper's units (N mm).
     """
     c, plant = scenario.controller, scenario.plant
     if c.kind == "pid":
@@ -46,7 +46,7 @@ def paper_verdict(scenario: Scenario) -> tuple[bool | None, str]:
     D0 = c.D0 if c.D0 is not None else plant.damping
     checks = check_stability(
         c.kind, k=c.k if c.k is not None else plant.stiffness,
-        D0=D0 * 1e3 if c.kind == "compact" else D0,
+        D0=D0,
         n=c.n if c.n is not None else plant.n,
         kv=c.kv or 0.0, kp=c.kp or 0.0, km=c.km or 1.0, alpha=c.alpha or 0.0, gamma=c.gamma,
         mT=plant.mass,
