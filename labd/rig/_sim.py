@@ -67,7 +67,8 @@ class SimRig(Rig):
         self._rng = np.random.default_rng(seed)
         self._noise: list[float] = []  # drawn in blocks, taken one a tick
         # Plain floats, not arrays: the tick's arithmetic on three numbers runs no numpy.
-        self._target = (0.0, 0.0, 0.0)
+        self._goal = (0.0, 0.0, 0.0)  # the regulators' targets [bar]
+        self._target = np.zeros(3)  # the same as an array (what tests inspect)
         self._pressures = (0.0, 0.0, 0.0)
         self._last_s = start_s
         self._started_s = start_s
@@ -95,7 +96,7 @@ class SimRig(Rig):
             return
         m0, m1, m2 = self._moment_per_bar
         p0, p1, p2 = self._pressures
-        g0, g1, g2 = self._target
+        g0, g1, g2 = self._goal
         try:
             if self.lag_s > 0:
                 # (1) is linear in the pressures, so the moment relaxes with their lag.
@@ -105,7 +106,7 @@ class SimRig(Rig):
                 self._pressures = (g0 + (p0 - g0) * decay, g1 + (p1 - g1) * decay,
                                    g2 + (p2 - g2) * decay)
             else:
-                self._pressures = self._target
+                self._pressures = self._goal
                 self.plant.step(m0 * g0 + m1 * g1 + m2 * g2, span)
             # The kernel refuses non-finite states and joints past _MAX_JOINT_RAD.
             diverged = False
@@ -156,10 +157,10 @@ class SimRig(Rig):
         a, b, c = as_triple(pressures_bar)
         target = (max(a, 0.0), max(b, 0.0), max(c, 0.0))  # NaN is left for volts to refuse
         volts = self.regulators.volts_of(*target)
-        self._target = target
+        self._goal, self._target = target, np.array(target)
         return Actuation(target, volts)
 
     def vent(self) -> Actuation:
         """Targets to zero; the chambers empty with the regulators' lag."""
-        self._target = (0.0, 0.0, 0.0)
+        self._goal, self._target = (0.0, 0.0, 0.0), np.zeros(3)
         return VENTED
