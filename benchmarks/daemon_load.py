@@ -21,6 +21,7 @@ import itertools
 import json
 import signal
 import statistics
+import subprocess
 import time
 from pathlib import Path
 
@@ -116,7 +117,11 @@ async def main() -> None:
                 await asyncio.sleep(0.2)
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=15)
+        try:  # a slow shutdown must not hide what went wrong above
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
     folder = data / "runs" / run["id"]
     with (folder / "samples.csv").open() as handle:
         ticks_recorded = [int(row["tick"]) for row in csv.DictReader(handle)]

@@ -70,7 +70,7 @@ def corollary_1_window(D0: float, km: float, mT: float, k2: float) -> tuple[floa
     c = k2 * mT
     D2 = 6 * c
     radicand = D0**2 - D2 * (4 * D0 + 3 / km) / 12
-    if D0 <= c + 3 * math.sqrt(c / km) or radicand < 0:
+    if c + 3 * math.sqrt(c / km) >= D0 or radicand < 0:
         return None
     D1 = 2 * math.sqrt(radicand)
     return (2 * D0 - D1) / D2 + 1 / 6, (2 * D0 + D1) / D2 + 1 / 6
