@@ -441,22 +441,18 @@ def integrate(
         if span - h_step < 1e-12 * max(1.0, abs(land)):
             h_step = span
         active = has_disturbance and t + 0.5 * h_step >= onset
-        start_mode = rates(y, active, coupling, lengths, arm, ipar, fpar, _FREE, f0, terms, S, A)
-        evaluations += 1
-        mode, jacobian_mode = start_mode, -2
+        mode = rates(y, active, coupling, lengths, arm, ipar, fpar, _FREE, f0, terms, S, A)
+        # Jacobian by forward differences, the active set held.
+        for j in range(size):
+            delta = 1.4901161193847656e-08 * max(abs(y[j]), 1e-3)
+            saved = y[j]
+            y[j] = saved + delta
+            rates(y, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
+            y[j] = saved
+            for r in range(size):
+                J[r, j] = (f1[r] - f0[r]) / delta
+        evaluations += size + 1
         while True:
-            if mode != jacobian_mode:
-                # Jacobian by forward differences, the active set held at ``mode``.
-                for j in range(size):
-                    delta = 1.4901161193847656e-08 * max(abs(y[j]), 1e-3)
-                    saved = y[j]
-                    y[j] = saved + delta
-                    rates(y, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
-                    y[j] = saved
-                    for r in range(size):
-                        J[r, j] = (f1[r] - f0[r]) / delta
-                evaluations += size
-                jacobian_mode = mode
             if accepted + rejected >= max_steps:
                 status, t_status = STATUS_STEPS, t
                 break
@@ -475,17 +471,13 @@ def integrate(
             _lu_solve(W, pivots, k2)
             for r in range(size):
                 trial[r] = y[r] + 2.0 * k1[r]
-            stage_mode = rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1,
-                               terms, S, A)
+            rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1, terms, S, A)
             for r in range(size):
                 k3[r] = f1[r] + (k1[r] - k2[r]) / h_step
             _lu_solve(W, pivots, k3)
             for r in range(size):
                 trial[r] = y[r] + 2.0 * k1[r] + k3[r]
-            last_mode = rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1,
-                              terms, S, A)
-            if stage_mode == start_mode:
-                stage_mode = last_mode
+            rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1, terms, S, A)
             for r in range(size):
                 k4[r] = f1[r] + (k1[r] - k2[r] - 8.0 / 3.0 * k3[r]) / h_step
             _lu_solve(W, pivots, k4)
@@ -507,12 +499,6 @@ def integrate(
                 h = min(max_step, max(h, h_step) if h_step == span else h_step * factor)
                 break
             rejected += 1
-            if stage_mode != start_mode and jacobian_mode == start_mode:
-                # The step reached across a switch and failed: try it once more with the
-                # Jacobian of the side it reached (leaving a limit, that is the feedback's
-                # fast mode, which the start's side does not see), at the same length.
-                mode = stage_mode
-                continue
             factor = 0.2 if not np.isfinite(error) else max(0.1, 0.9 * error ** (-1.0 / 3.0))
             h_step *= factor
             h = h_step

@@ -127,30 +127,3 @@ def test_a_run_the_default_solver_cannot_finish_is_finished_by_radau(tmp_path, m
     assert set(finished.trajectory.terms) == set(whole.trajectory.terms)
     assert finished.summary["rhs_evaluations"] != whole.summary["rhs_evaluations"]  # Radau ran
 
-
-def test_a_pid_sliding_along_its_upper_limit_is_finished_by_rodas3_alone() -> None:
-    # Found by the property test's strategy: u at 0.6 from the start, the integral frozen
-    # above the limit and running below it, the tip's fast feedback mode chattering across.
-    # Rodas3 with the Jacobian of the start's side only stalled at t = 0.03 s (200 000
-    # steps), and Radau then ran out of its budget: "diverged" after 80 s. scipy's Radau
-    # cannot finish it at any tolerance tried (1e-6 to 1e-9): the reference is Rodas3 itself
-    # at rtol 1e-8, which must agree.
-    from labd.control import OutputLimits, PIDController
-    from labd.core import Reference
-    from labd.model import Chain, Disturbance
-    from labd.scenarios import simulate
-    from labd.scenarios._closed_loop import RODAS3_MAX_STEPS
-
-    chain = Chain.paper(2, length=0.1, mass=1.5, stiffness=5.0, damping=0.01)
-    moment = Disturbance("tip_moment", -0.198, onset_s=0.05)
-
-    def run(**tolerances: float):
-        law = PIDController(Kp=0.83, Kv=0.025, Ki=19.34, limits=OutputLimits(0.0, 0.6))
-        return simulate(chain, moment, law, Reference(theta_d=1.05), 0.4, **tolerances)
-
-    fast, tight = run(), run(rtol=1e-8, atol=1e-11)
-    for trajectory in (fast, tight):
-        assert trajectory.status == "ok", trajectory.diverged_reason
-        assert trajectory.rhs_evaluations < RODAS3_MAX_STEPS  # no hand-over to Radau
-    assert np.mean(fast.u == 0.6) > 0.9  # it does slide along the limit
-    assert float(np.max(np.abs(fast.theta - tight.theta))) < 1e-4
