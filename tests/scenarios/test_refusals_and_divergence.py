@@ -126,4 +126,3 @@ def test_a_run_the_default_solver_cannot_finish_is_finished_by_radau(tmp_path, m
     assert float(np.max(np.abs(finished.trajectory.theta - whole.trajectory.theta))) < 1e-4
     assert set(finished.trajectory.terms) == set(whole.trajectory.terms)
     assert finished.summary["rhs_evaluations"] != whole.summary["rhs_evaluations"]  # Radau ran
-
