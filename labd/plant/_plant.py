@@ -72,15 +72,32 @@ class Plant:
         self._t = float(t0)
         self._stiffness_block = chain.stiffness * np.eye(chain.n)
         self._damping_block = chain.damping * np.eye(chain.n)
-        self._qdot = derivative(chain, self._q, self._p, 0.0, self.disturbance, self._t).qdot
+        self._qdot: Vector | None = None  # M(q)^-1 p, computed when first asked for
         self.rhs_evaluations = 0
+        #: ``rodas3``: a step ending with a joint bent further [rad] raises FloatingPointError.
+        self.joint_limit_rad = math.inf
         if integrator == "rodas3":
             kernel.warm()
+            n = chain.n
             self._kernel_chain = chain_arrays(chain)
             self._kernel_h = kernel.FIRST_STEP_S
-            inertia = float(np.mean(np.diag(mass_matrix(chain, np.zeros(chain.n)))))
-            self._kernel_atol = np.full(2 * chain.n + 1, atol)
-            self._kernel_atol[chain.n : 2 * chain.n] *= inertia
+            inertia = float(np.mean(np.diag(mass_matrix(chain, np.zeros(n)))))
+            self._kernel_atol = np.full(2 * n + 1, atol)
+            self._kernel_atol[n : 2 * n] *= inertia
+            # Built once and reused: the sim rig calls the kernel every tick.
+            self._ipar = np.zeros(kernel.IPAR_SIZE, dtype=np.int64)
+            self._fpar = np.zeros(kernel.FPAR_SIZE)
+            self._ipar[kernel.I_N] = n
+            self._fpar[kernel.F_K], self._fpar[kernel.F_D] = chain.stiffness, chain.damping
+            self._fpar[kernel.F_LOWER], self._fpar[kernel.F_UPPER] = -math.inf, math.inf
+            self._kernel_disturbance()
+            # The state lives in one array the kernel advances in place; q and p view it.
+            self._y = np.zeros(2 * n + 1)
+            self._y[:n], self._y[n : 2 * n] = self._q, self._p
+            self._q, self._p = self._y[:n], self._y[n : 2 * n]
+            self._y_held = self._y[: 2 * n]
+            self._atol_held = self._kernel_atol[: 2 * n]
+        self._theta: float | None = None  # sum q, once asked for or given by the kernel
 
     @property
     def t(self) -> float:
@@ -100,17 +117,25 @@ class Plant:
     @property
     def qdot(self) -> Vector:
         """Joint rates [rad/s], shape (n,) (a copy)."""
-        return self._qdot.copy()
+        return self._rates().copy()
+
+    def _rates(self) -> Vector:
+        if self._qdot is None:
+            M = mass_matrix(self.chain, self._q)
+            self._qdot = np.linalg.solve(M, self._p).astype(np.float64)
+        return self._qdot
 
     @property
     def theta(self) -> float:
         """Tip rotation ``sum q`` [rad]."""
-        return float(self._q.sum())
+        if self._theta is None:
+            self._theta = float(self._q.sum())
+        return self._theta
 
     @property
     def theta_dot(self) -> float:
         """Tip rotation rate [rad/s]."""
-        return float(self._qdot.sum())
+        return float(self._rates().sum())
 
     def tip(self) -> tuple[float, float]:
         """Tip position (x, y) [m] in the bending plane."""
@@ -126,6 +151,13 @@ class Plant:
     def set_disturbance(self, disturbance: Disturbance) -> None:
         """Replace the disturbance (takes effect from its own onset time)."""
         self.disturbance = disturbance
+        if self.integrator == "rodas3":
+            self._kernel_disturbance()
+
+    def _kernel_disturbance(self) -> None:
+        self._ipar[kernel.I_DISTURBANCE] = _KERNEL_DISTURBANCES[self.disturbance.kind]
+        self._fpar[kernel.F_D0] = self.disturbance.d0
+        self._fpar[kernel.F_ONSET] = self.disturbance.onset_s
 
     def step(self, u: float, dt: float) -> None:
         """Advance ``dt`` seconds holding the input at ``u`` (zero-order hold)."""
@@ -146,51 +178,45 @@ class Plant:
         """
         if self.integrator != "rodas3":
             raise ValueError("step_lagged needs the rodas3 integrator")
-        values = (u_start, u_target, lag_s, dt)
-        if not all(math.isfinite(v) for v in values) or dt <= 0 or lag_s <= 0:
+        if not (math.isfinite(u_start) and math.isfinite(u_target) and math.isfinite(lag_s)
+                and math.isfinite(dt) and dt > 0 and lag_s > 0):
+            values = (u_start, u_target, lag_s, dt)
             raise ValueError(f"step_lagged needs finite inputs, dt > 0 and lag_s > 0, got {values}")
+        # The kernel lands a step on the disturbance's onset by itself.
+        self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED
+        self._y[2 * self.chain.n] = u_start
         t_end = self._t + dt
-        onset = self.disturbance.onset_s
-        u = u_start
-        if self.disturbance.kind != "none" and self._t < onset < t_end:
-            u = self._kernel_advance(kernel.LAW_LAGGED, u, u_target, lag_s, onset)
-        u = self._kernel_advance(kernel.LAW_LAGGED, u, u_target, lag_s, t_end)
-        self._t = t_end
-        self._qdot = derivative(self.chain, self._q, self._p, u, self.disturbance, t_end).qdot
-        return u
+        self._kernel_call(self._y, self._kernel_atol, t_end, u_target, lag_s)
+        return float(self._y[2 * self.chain.n])
 
-    def _kernel_advance(
-        self, law: int, u_start: float, u_target: float, lag_s: float, t_end: float
-    ) -> float:
-        n = self.chain.n
-        ipar = np.zeros(kernel.IPAR_SIZE, dtype=np.int64)
-        fpar = np.zeros(kernel.FPAR_SIZE)
-        ipar[kernel.I_N], ipar[kernel.I_LAW] = n, law
-        ipar[kernel.I_DISTURBANCE] = _KERNEL_DISTURBANCES[self.disturbance.kind]
-        fpar[kernel.F_K], fpar[kernel.F_D] = self.chain.stiffness, self.chain.damping
-        fpar[kernel.F_D0], fpar[kernel.F_ONSET] = self.disturbance.d0, self.disturbance.onset_s
-        fpar[kernel.F_LOWER], fpar[kernel.F_UPPER] = -math.inf, math.inf
-        fpar[kernel.F_U], fpar[kernel.F_LAG] = u_target, lag_s
-        y0 = np.concatenate([self._q, self._p, [u_start]])
-        if law == kernel.LAW_CONSTANT:
-            y0 = y0[: 2 * n]
+    def _kernel_call(
+        self, y: Vector, atol: Vector, t_end: float, u_target: float, lag_s: float
+    ) -> None:
+        # One compiled call a tick and as little Python around it as can be: the sim rig's
+        # loop runs it with its caches cold (other processes ran in between), where every
+        # numpy or Python call costs tens of microseconds.
         coupling, lengths, arm = self._kernel_chain
-        Y, _, reached, status, _, evaluations, _, _, h = kernel.integrate(
-            coupling, lengths, arm, ipar, fpar, y0, np.array([self._t, t_end]), self.rtol,
-            self._kernel_atol[: y0.size], max(self.max_step_s, t_end - self._t), math.inf,
-            math.inf, math.inf, 1_000_000, self._kernel_h,
+        status, h, evaluations, theta = kernel.advance(
+            coupling, lengths, arm, self._ipar, self._fpar, y, self._t, t_end, u_target, lag_s,
+            self.rtol, atol, max(self.max_step_s, t_end - self._t), self.joint_limit_rad,
+            self._kernel_h,
         )
-        self.rhs_evaluations += int(evaluations)
-        if status != kernel.STATUS_OK or reached != 1:
-            raise FloatingPointError(f"the plant's integration failed (status {status})")
-        self._kernel_h = float(h)
-        self._q, self._p = Y[1, :n].copy(), Y[1, n : 2 * n].copy()
-        return float(Y[1, 2 * n]) if law == kernel.LAW_LAGGED else u_target
+        self.rhs_evaluations += evaluations
+        if status != kernel.STATUS_OK:
+            what = ("a joint went past its limit" if status == kernel.STATUS_JOINT
+                    else f"status {status}")
+            raise FloatingPointError(f"the plant's integration failed ({what})")
+        self._t = t_end
+        self._kernel_h = h
+        self._theta = theta
+        self._qdot = None
 
     def _advance(self, u: float, t_end: float) -> None:
         if self.integrator == "rodas3":
-            self._kernel_advance(kernel.LAW_CONSTANT, u, u, 1.0, t_end)
-        elif self.integrator == "ros2":
+            self._ipar[kernel.I_LAW] = kernel.LAW_CONSTANT
+            self._kernel_call(self._y_held, self._atol_held, t_end, u, 1.0)
+            return
+        if self.integrator == "ros2":
             span = t_end - self._t
             steps = max(1, math.ceil(span / self.max_step_s - 1e-9))
             h = span / steps
@@ -211,7 +237,8 @@ class Plant:
         else:
             self._advance_scipy(u, t_end)
         self._t = t_end
-        self._qdot = derivative(self.chain, self._q, self._p, u, self.disturbance, t_end).qdot
+        self._qdot = None
+        self._theta = None
 
     def _advance_scipy(self, u: float, t_end: float) -> None:
         n = self.chain.n
