@@ -386,7 +386,7 @@ class _History:
 
     Samples are interpolated through y values only: a Hermite interpolant would use f at
     the step's ends, and on this stiff system f multiplies the (tolerated) error of the fast
-    mode by h * 3e4, which spoils the sampled momenta and the input u.
+    mode by h * 7e4 (its rate, 1/s), which spoils the sampled momenta and the input u.
     """
 
     def __init__(self, B: int, N: int) -> None:
