@@ -543,8 +543,10 @@ def advance(
     grid = np.empty(2)
     grid[0] = t0
     grid[1] = t1
-    Y, _, reached, status, _, evaluations, _, _, h = integrate(
-        coupling, lengths, arm, ipar, fpar, y, grid, rtol, atol, max_step, joint_limit,
+    Y = np.full((2, y.size), np.nan)
+    R = np.full((2, TERMS_SIZE), np.nan)
+    reached, status, _, evaluations, _, _, h = _integrate_into(
+        Y, R, coupling, lengths, arm, ipar, fpar, y, grid, rtol, atol, max_step, joint_limit,
         np.inf, np.inf, 1_000_000, h0)
     theta = np.nan
     if status == STATUS_OK and reached == 1:
