@@ -396,7 +396,10 @@ async def supervise(settings: Settings, profile_source: str) -> int:
                 control = _Child("control", {**base, "restart_note": (
                     f"control process ended unexpectedly ({what}) at {stamp}; restarted into "
                     "IDLE (the board's watchdog vented)")})
-                await control.start()
+                door = (await control.start()).get("estop_port")
+                if door:  # a free port unless --estop-port: it may have changed
+                    print("labd serve: the e-stop port is now "
+                          f"{_url(settings.host, door)}/api/estop", flush=True)
             if "api" in ended:
                 assert api.proc is not None
                 print(f"labd serve: the API process ended ({describe_exit(api.proc.returncode)});"

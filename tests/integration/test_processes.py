@@ -128,6 +128,10 @@ def test_losing_the_control_process_restarts_it_idle_and_says_so(served) -> None
     reasons = [f["reason"] for f in status["faults"]]
     assert any("control process ended unexpectedly (killed by SIGKILL)" in r for r in reasons)
     running(served)
+    # The new control process has its own e-stop port (a free one), said and served.
+    assert f"the e-stop port is now {status['estop_url']}" in served.log()
+    reply = httpx.post(status["estop_url"], timeout=5.0)
+    assert reply.status_code == 200 and reply.json()["state"] == "ESTOP"
 
 
 def test_killing_labd_serve_leaves_no_process_behind(served) -> None:
