@@ -74,7 +74,12 @@ def _leave_unit_at(port: str, comm: str) -> None:
     """Another client: opens at 9600, sends COMM (e.g. ``30000``: 38400) and goes away."""
     with serial.Serial(port, 9600, timeout=1.0) as client:
         client.write(encode_command("COMM", comm))
-        assert decode_reply(client.read_until(b"\r")) == "OKAY"
+        reply = decode_reply(client.read_until(b"\r"))
+        if reply == "RESET":
+            # A reset that ended while no client had the port open: a pseudo-terminal keeps
+            # what the unit sent then (a real serial port would have dropped it).
+            reply = decode_reply(client.read_until(b"\r"))
+        assert reply == "OKAY"
 
 
 # -- finding 1: stop() left the unit at 115200, so every later start needed a break --------------
