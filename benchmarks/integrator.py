@@ -23,13 +23,9 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
-import numpy as np
-from scipy.integrate import solve_ivp
+from _lsoda import pid_theta_lsoda
 
-from labd.control import PIDController
-from labd.model import mass_matrix, velocity_quadratic
 from labd.scenarios import load_scenario, paper_scenarios_dir, run_scenario
 
 _COLD = """
@@ -46,32 +42,8 @@ print(json.dumps({{"process_s": time.perf_counter() - started,
 def plain_lsoda(path: str) -> tuple[float, float]:
     """Wall time and overshoot of a plain LSODA solve of the scenario's PID loop."""
     scenario = load_scenario(path)
-    chain = scenario.plant.chain()
-    disturbance = scenario.disturbance.disturbance()
-    controller = scenario.controller.build(chain, disturbance)
-    assert isinstance(controller, PIDController), "the LSODA reference is written for the PID"
-    Kp, Kv, Ki = controller.Kp, controller.Kv, controller.Ki
-    lower, upper = controller.limits.lower, controller.limits.upper
-    theta_d, n = scenario.setpoint.theta, chain.n
-
-    def rhs(t: float, y: np.ndarray) -> np.ndarray:
-        q, p, integral = y[:n], y[n : 2 * n], y[2 * n]
-        qdot = np.linalg.solve(mass_matrix(chain, q), p)
-        error = theta_d - q.sum()
-        v = Kp * error - Kv * qdot.sum() + Ki * integral
-        u = min(max(v, lower), upper)
-        frozen = (u != v) and ((u >= upper and error > 0) or (u <= lower and error < 0))
-        pdot = (velocity_quadratic(chain, q, qdot) - chain.stiffness * q - chain.damping * qdot
-                + u - disturbance.vector(chain, q, t))
-        return np.concatenate([qdot, pdot, [0.0 if frozen else error]])
-
-    grid = np.linspace(0.0, scenario.duration_s,
-                       round(scenario.duration_s / scenario.sample_period_s) + 1)
-    started = time.perf_counter()
-    solution = solve_ivp(rhs, (0.0, scenario.duration_s), np.zeros(2 * n + 1), method="LSODA",
-                         rtol=1e-6, atol=1e-9, t_eval=grid)
-    wall = time.perf_counter() - started
-    theta = solution.y[:n].sum(axis=0)
+    theta, wall = pid_theta_lsoda(scenario)
+    theta_d = scenario.setpoint.theta
     return wall, float(max(0.0, (theta.max() - theta_d) / theta_d * 100))
 
 

@@ -20,42 +20,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from _lsoda import pid_theta_lsoda
 
-from labd.model import mass_matrix, velocity_quadratic
 from labd.scenarios import Scenario, paper_scenarios_dir, run_scenario, simulate
 from labd.sweep import SweepSpec, integrate_pid_batch, parse_set, run_sweep
 
 BASE = paper_scenarios_dir() / "fig2b_pid_ki10.toml"
 
 
-def lsoda_run(scenario: Scenario, rtol: float = 1e-6, atol: float = 1e-9) -> np.ndarray:
+def lsoda_run(scenario: Scenario) -> np.ndarray:
     """theta on the 10 ms grid, by solve_ivp(LSODA) on the plain closed-loop equations."""
-    chain = scenario.plant.chain()
-    disturbance = scenario.disturbance.disturbance()
-    c = scenario.controller
-    Kp, Kv, Ki, lower, upper = float(c.Kp), float(c.Kv), float(c.Ki), c.u_min, c.u_max
-    theta_d, n = scenario.setpoint.theta, chain.n
-
-    def rhs(t: float, y: np.ndarray) -> np.ndarray:
-        q, p, x = y[:n], y[n : 2 * n], y[2 * n]
-        qdot = np.linalg.solve(mass_matrix(chain, q), p)
-        error = theta_d - q.sum()
-        unlimited = Kp * error - Kv * qdot.sum() + Ki * x
-        u = min(max(unlimited, lower), upper)
-        pdot = (velocity_quadratic(chain, q, qdot) - chain.stiffness * q
-                - chain.damping * qdot + u - disturbance.vector(chain, q, t))
-        winding_up = (u >= upper and error > 0) or (u <= lower and error < 0)
-        xdot = 0.0 if (unlimited != u and winding_up) else error
-        return np.concatenate([qdot, pdot, [xdot]])
-
-    grid = np.arange(round(scenario.duration_s / scenario.sample_period_s) + 1) * (
-        scenario.sample_period_s)
-    solution = solve_ivp(rhs, (0.0, scenario.duration_s), np.zeros(2 * n + 1), method="LSODA",
-                         t_eval=grid, rtol=rtol, atol=atol)
-    if not solution.success:
-        raise RuntimeError(solution.message)
-    return np.asarray(solution.y[:n].sum(axis=0))
+    return pid_theta_lsoda(scenario)[0]
 
 
 def overshoot(theta: np.ndarray, theta_d: float) -> float:
