@@ -528,15 +528,16 @@ def controller_json(daemon: Daemon) -> dict[str, Any]:
             "warnings": daemon.warnings}
 
 
-def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[str, Any]:
-    """E-stop through the control socket, without asyncio or HTTP; returns the reply.
+def ask_control(socket_path: Path, op: str, client: str | None = None,
+                timeout_s: float = 2.0) -> dict[str, Any]:
+    """One request through the control socket, without asyncio or HTTP; returns the reply.
 
     Raises ``OSError`` when no control process listens there.
     """
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout_s)
         sock.connect(str(socket_path))
-        sock.sendall(json.dumps({"id": 1, "op": "estop", "client": client}).encode() + b"\n")
+        sock.sendall(json.dumps({"id": 1, "op": op, "client": client}).encode() + b"\n")
         data = b""
         while not data.endswith(b"\n"):
             chunk = sock.recv(65536)
@@ -546,3 +547,8 @@ def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[s
             # Snapshots are sent only to subscribed links: the first line is the reply.
     reply: dict[str, Any] = json.loads(data.split(b"\n", 1)[0])
     return reply
+
+
+def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[str, Any]:
+    """E-stop through the control socket (``labd estop``); returns the reply."""
+    return ask_control(socket_path, "estop", client, timeout_s)

@@ -6,11 +6,9 @@ test also fails on a JavaScript error or on any request that leaves localhost (`
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
-import socket
 from pathlib import Path
 
 import pytest
@@ -18,7 +16,7 @@ from browser_support import TOKEN, VIEWPORT, Daemon, Requests, wait_until
 from playwright.sync_api import BrowserContext, Page, expect
 from screenshots import screenshot_dir
 
-from labd.daemon._control import control_socket_path
+from labd.daemon._control import ask_control, control_socket_path
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -137,14 +135,7 @@ def test_estop_button(idle_daemon: Daemon, authed: None, page: Page) -> None:
 
 def control_status(daemon: Daemon) -> dict:
     """The control process's status through its socket, with no HTTP (the API may be frozen)."""
-    with socket.socket(socket.AF_UNIX) as sock:
-        sock.settimeout(5.0)
-        sock.connect(str(control_socket_path(daemon.data_dir)))
-        sock.sendall(b'{"id": 1, "op": "status"}\n')
-        data = b""
-        while not data.endswith(b"\n"):
-            data += sock.recv(65536)
-    return dict(json.loads(data.split(b"\n", 1)[0])["status"])
+    return dict(ask_control(control_socket_path(daemon.data_dir), "status")["status"])
 
 
 def test_estop_button_vents_while_the_api_process_is_frozen(idle_daemon: Daemon,
