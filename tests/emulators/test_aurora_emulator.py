@@ -378,19 +378,30 @@ from sksurgerynditracker.nditracker import NDITracker
 tracker = NDITracker({"tracker type": "aurora", "serial port": sys.argv[1],
                       "use quaternions": True})
 tracker.start_tracking()
-for _ in range(int(sys.argv[2])):
+wanted, valid_only = int(sys.argv[2]), sys.argv[3] == "valid"
+printed = 0
+for _ in range(wanted if not valid_only else 100 * wanted):
     handles, _, frames, tracking, _ = tracker.get_frame()
+    values = [[float(v) for v in t.reshape(-1)] for t in tracking]
+    if valid_only and values[0][0] != values[0][0]:  # NaN: MISSING while the field settles
+        continue
     print(json.dumps({"handles": [int(h) for h in handles],
-                      "frames": [int(f) for f in frames],
-                      "tracking": [[float(v) for v in t.reshape(-1)] for t in tracking]}))
+                      "frames": [int(f) for f in frames], "tracking": values}))
+    printed += 1
+    if printed == wanted:
+        break
 tracker.stop_tracking()
 tracker.close()
 """
 
 
-def _run_sksurgery(port: str, frames: int) -> list[dict[str, Any]]:
+def _run_sksurgery(port: str, frames: int, *, valid_only: bool = False) -> list[dict[str, Any]]:
+    """``frames`` frames read by scikit-surgerynditracker; with ``valid_only``, the first that
+    carry a pose (however many polls fall in the settling after TSTART: the client polls as
+    fast as the line allows, the field settles over the unit's frames)."""
     done = subprocess.run(
-        [sys.executable, "-c", _SKSURGERY_CLIENT, port, str(frames)],
+        [sys.executable, "-c", _SKSURGERY_CLIENT, port, str(frames),
+         "valid" if valid_only else "all"],
         capture_output=True,
         text=True,
         timeout=20,

@@ -131,7 +131,8 @@ async def test_scikit_surgerynditracker_sees_the_plant_through_labd_emulate_s_be
 
             holder = asyncio.create_task(keep_holding())
             try:
-                frames = await asyncio.to_thread(_run_sksurgery, bench.ports.tracker, 40)
+                frames = await asyncio.to_thread(_run_sksurgery, bench.ports.tracker, 10,
+                                                 valid_only=True)
             finally:
                 holder.cancel()
             plant_theta = bench.state.theta
