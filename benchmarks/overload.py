@@ -236,7 +236,7 @@ async def load_metadata(base: str, stop: asyncio.Event) -> str:
             refused: int | str = (await http.post("/api/runs", content=json.dumps(
                 {"metadata": {"blob": "m" * (5 << 20)}}),
                 headers={"Content-Type": "application/json"})).status_code
-        except httpx.TransportError as exc:  # the reply came while httpx was still sending
+        except httpx.TransportError as exc:  # the lingering close failed: the 413 was lost
             refused = f"the connection closed ({type(exc).__name__})"
         while not stop.is_set():
             await http.get("/api/status")

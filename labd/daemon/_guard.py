@@ -21,8 +21,9 @@ import logging
 import resource
 import time
 from collections.abc import Awaitable, Callable, Iterable, MutableMapping
-from typing import Any
+from typing import Any, cast
 
+import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from labd.core import same_origin_refusal
@@ -79,15 +80,20 @@ class ConnectionGuard:
 
         class GuardedH11Protocol(H11Protocol):
             _labd_timer: Any = None
+            _labd_linger: _LingeringClose
 
             def connection_made(self, transport: Any) -> None:
-                super().connection_made(transport)
+                self._labd_linger = _LingeringClose(transport, self)
+                super().connection_made(cast(asyncio.Transport, self._labd_linger))
                 if not guard._admit(self):
                     transport.abort()
                     return
                 self._labd_arm_timer()
 
             def data_received(self, data: bytes) -> None:
+                if self._labd_linger.lingering:
+                    self._labd_linger.discard(data)
+                    return
                 guard._touch(self)
                 super().data_received(data)
 
@@ -97,6 +103,7 @@ class ConnectionGuard:
                 self._labd_arm_timer()
 
             def connection_lost(self, exc: Exception | None) -> None:
+                self._labd_linger.forget()
                 guard._forget(self)
                 if self._labd_timer is not None:
                     self._labd_timer.cancel()
@@ -164,24 +171,54 @@ async def _send_json(send: Send, status: int, content: dict[str, Any]) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-#: After a 413, what is still read and thrown away before the connection closes (a "lingering
-#: close", as nginx does): closing on unread data makes the kernel reset the connection, and a
-#: client still sending would lose the 413 that explains why.
+#: When the server closes a connection whose client is still sending a request body (a 413 to
+#: a body too large), it first says everything, half-closes, and reads and drops what still comes
+#: (a "lingering close", as nginx does): closing with unread data makes the kernel reset the
+#: connection, and the reset destroys the reply still in flight, so the client never learns why.
 LINGER_BYTES = 16 * 1024 * 1024
 LINGER_S = 5.0
 
 
-async def _linger(receive: Receive) -> None:
-    discarded = 0
-    try:
-        async with asyncio.timeout(LINGER_S):
-            while discarded < LINGER_BYTES:
-                message = await receive()
-                if message["type"] != "http.request" or not message.get("more_body", False):
-                    return
-                discarded += len(message.get("body", b""))
-    except TimeoutError:
-        return
+class _LingeringClose:
+    """The transport as uvicorn's protocol sees it; only ``close`` differs (see LINGER_BYTES)."""
+
+    def __init__(self, transport: Any, protocol: Any) -> None:
+        self._transport = transport
+        self._protocol = protocol
+        self.lingering = False
+        self._discarded = 0
+        self._deadline: asyncio.TimerHandle | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+    def is_closing(self) -> bool:
+        return self.lingering or bool(self._transport.is_closing())
+
+    def close(self) -> None:
+        transport = self._transport
+        if self.lingering or transport.is_closing():
+            return
+        conn = getattr(self._protocol, "conn", None)
+        still_sending = conn is not None and conn.their_state is h11.SEND_BODY
+        if not still_sending or not transport.can_write_eof():
+            transport.close()
+            return
+        self.lingering = True
+        transport.write_eof()  # after what is buffered: the whole reply, then FIN
+        transport.resume_reading()  # uvicorn may have paused it while its buffer was full
+        self._deadline = asyncio.get_running_loop().call_later(LINGER_S, transport.close)
+
+    def discard(self, data: bytes) -> None:
+        """Drop what a lingering connection's client still sends; close once it is too much."""
+        self._discarded += len(data)
+        if self._discarded > LINGER_BYTES:
+            self._transport.close()
+
+    def forget(self) -> None:
+        if self._deadline is not None:
+            self._deadline.cancel()
+            self._deadline = None
 
 
 class BodyLimit:
@@ -204,7 +241,6 @@ class BodyLimit:
                     too_large = False
                 if too_large:
                     await _send_json(send, 413, {"detail": detail})
-                    await _linger(receive)
                     return
         if any(name == b"content-length" for name, _ in scope.get("headers", ())):
             await self.app(scope, receive, send)  # h11 holds the body to its stated length
@@ -221,7 +257,6 @@ class BodyLimit:
             size += len(chunk)
             if size > self.max_bytes:
                 await _send_json(send, 413, {"detail": detail})
-                await _linger(receive)
                 return
             chunks.append(chunk)
             if not message.get("more_body", False):

@@ -145,9 +145,28 @@ def test_a_huge_chunked_body_is_cut_off_with_413(served) -> None:
     assert served.status()["setpoint"]["theta_rad"] == 0.25
 
 
-@pytest.mark.xfail(strict=False, reason="known race, issue 10: a 413 to a 5 MB body sometimes "
-                   "reaches the client as headers only (peer closed, 0 of 44 body bytes): the "
-                   "lingering close drops the reply's body; 1 of 4 fresh-clone runs")
+def test_a_client_that_sends_all_of_a_too_large_body_first_still_reads_the_whole_413(
+        served) -> None:
+    # As httpx and requests do: the whole body out, then the reply read. The daemon answers 413
+    # from the headers; the reply must survive the client's body still arriving behind it.
+    body = b"{" + b" " * (5 * 1024 * 1024) + b"}"
+    head = (f"POST /api/runs HTTP/1.1\r\nHost: 127.0.0.1\r\n{AUTH_HEADER}"
+            f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n")
+    for attempt in range(8):
+        with socket.create_connection(("127.0.0.1", served.port), timeout=10) as sock:
+            try:
+                sock.sendall(head.encode() + body)
+            except (BrokenPipeError, ConnectionResetError) as error:
+                pytest.fail(f"attempt {attempt}: the daemon reset the connection ({error})")
+            reply = read_reply(sock)
+            assert sock.recv(1) == b""  # then it closed, cleanly
+        head_part, _, json_part = reply.partition(b"\r\n\r\n")
+        assert head_part.startswith(b"HTTP/1.1 413"), (attempt, reply[:200])
+        assert json.loads(json_part)["detail"].startswith("request body over"), (attempt, reply)
+    assert served.status()["recording"] is None
+    estop_answers(served)
+
+
 def test_run_metadata_is_bounded_and_stays_out_of_the_status(served) -> None:
     big = {"blob": "x" * (100 * 1024)}  # under the body limit, over the metadata limit
     reply = served.http.post("/api/runs", json={"metadata": big})
