@@ -156,10 +156,13 @@ class _Calls:
         return _Call("PUT", "/api/setpoint", lambda r: dict(r.json()["setpoint"]), body)
 
     @staticmethod
-    def controller(kind: str, gains: Mapping[str, float]) -> _Call[list[str]]:
+    def controller(kind: str, gains: Mapping[str, float],
+                   settings: Mapping[str, str] | None = None) -> _Call[list[str]]:
+        body: dict[str, Any] = {"kind": kind, "gains": dict(gains)}
+        if settings:
+            body["settings"] = dict(settings)
         return _Call("PUT", "/api/controller",
-                     lambda r: [str(w) for w in r.json().get("warnings", [])],
-                     {"kind": kind, "gains": dict(gains)})
+                     lambda r: [str(w) for w in r.json().get("warnings", [])], body)
 
     @staticmethod
     def disturbance(kind: str, value: float, onset_s: float,
@@ -377,13 +380,16 @@ class LabdClient:
         """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
         return self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
-    def set_controller(self, kind: str, **gains: float) -> list[str]:
+    def set_controller(self, kind: str, settings: Mapping[str, str] | None = None,
+                       **gains: float) -> list[str]:
         """Switch to law ``kind`` with gains by the paper's names; returns stability warnings.
 
         ``compact``: ``kv, kp, km, alpha, n, gamma``; ``energy_shaping``: ``kv, kp, km,
         alpha, gamma``; ``pid``: ``Kp, Kv, Ki``; ``open_loop``: ``p1, p2, p3`` [bar].
+        ``settings``: choices that are not gains, e.g. ``{"estimate_start": "zero"}`` for
+        ``compact`` (where xi starts: ``"bumpless"``, the default, or ``"zero"``).
         """
-        return self._do(_Calls.controller(kind, gains))
+        return self._do(_Calls.controller(kind, gains, settings))
 
     def set_disturbance(
         self, kind: str, value: float = 0.0, onset_s: float = 0.0, **extra: Any
@@ -609,9 +615,10 @@ class AsyncLabdClient:
         """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
         return await self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
-    async def set_controller(self, kind: str, **gains: float) -> list[str]:
+    async def set_controller(self, kind: str, settings: Mapping[str, str] | None = None,
+                             **gains: float) -> list[str]:
         """Switch law or gains (see :meth:`LabdClient.set_controller`); returns warnings."""
-        return await self._do(_Calls.controller(kind, gains))
+        return await self._do(_Calls.controller(kind, gains, settings))
 
     async def set_disturbance(
         self, kind: str, value: float = 0.0, onset_s: float = 0.0, **extra: Any

@@ -1,7 +1,7 @@
 """Control laws (10)+(26), (29) and the baseline PID, and the paper's stability conditions."""
 
 from labd.control._base import Controller, ControlOutput, OutputLimits
-from labd.control._compact import CompactController
+from labd.control._compact import ESTIMATE_STARTS, CompactController, EstimateStart
 from labd.control._energy_shaping import (
     EnergyShapingController,
     EstimatorKind,
@@ -22,11 +22,13 @@ from labd.control._stability import (
 )
 
 __all__ = [
+    "ESTIMATE_STARTS",
     "N_MM_PER_N_M",
     "CompactController",
     "ControlOutput",
     "Controller",
     "EnergyShapingController",
+    "EstimateStart",
     "EstimatorKind",
     "LoopAnalysis",
     "OutputLimits",

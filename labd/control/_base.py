@@ -142,3 +142,7 @@ class Controller(ABC):
     @abstractmethod
     def gains(self) -> dict[str, float]:
         """The law's gains by the paper's names."""
+
+    def settings(self) -> dict[str, str]:
+        """The law's named settings that are not gains (e.g. where an estimate starts)."""
+        return {}

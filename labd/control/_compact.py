@@ -10,15 +10,28 @@ sign of the gamma term follows (26): the extracted text of (29) disagrees with i
 (26) is the one the stability proof of Proposition 3 uses. While ``u`` is not limited it
 contains ``xi`` itself and the ``xi`` terms cancel: ``xi`` is then a pure integrator, so the
 loop's forward-Euler step is exact for any ``alpha dt``.
+
+Where ``xi`` starts is a setting, not a gain (the paper does not say): ``"bumpless"`` (the
+daemon's default) starts it at the quasi-static balance of the measured state under the input
+being applied, so arming at rest starts with the weight already compensated; ``"zero"``
+starts it at 0, as an integrator left at its initial value would, and the estimate then has
+to learn the weight at the rate ``alpha``. With ``"zero"`` and ``alpha = 0`` (and
+``gamma = 0``, ``theta* = theta_d``) ``u~`` stays 0: (29) without its compensation term.
 """
 
 from __future__ import annotations
+
+from typing import Literal, get_args
 
 import numpy as np
 
 from labd.control._base import Controller, ControlOutput, OutputLimits
 from labd.core import Measurement, Reference
 from labd.model import Vector
+
+EstimateStart = Literal["bumpless", "zero"]
+#: Where ``xi`` may start when the law is armed (see the module's docstring).
+ESTIMATE_STARTS: tuple[str, ...] = get_args(EstimateStart)
 
 
 class CompactController(Controller):
@@ -39,15 +52,24 @@ class CompactController(Controller):
         n: int,
         gamma: float = 0.0,
         limits: OutputLimits | None = None,
+        estimate_start: EstimateStart = "bumpless",
     ) -> None:
         super().__init__(limits)
+        if estimate_start not in ESTIMATE_STARTS:
+            raise ValueError(f"estimate_start must be one of {', '.join(ESTIMATE_STARTS)}, "
+                             f"got {estimate_start!r}")
         if km <= 0:
             raise ValueError(f"km must be positive, got {km}")
         if n < 1:
             raise ValueError(f"n must be at least 1, got {n}")
         self.k, self.D0 = k, D0
         self.kv, self.kp, self.km, self.alpha, self.gamma, self.n = kv, kp, km, alpha, gamma, n
+        self.estimate_start: EstimateStart = estimate_start
         self.state = np.zeros(1)
+
+    def settings(self) -> dict[str, str]:
+        """``estimate_start``."""
+        return {"estimate_start": self.estimate_start}
 
     def gains(self) -> dict[str, float]:
         """``kv, kp, km, alpha, gamma, n``."""
@@ -59,7 +81,9 @@ class CompactController(Controller):
         return self.k / self.n - self.kp * self.km - self.km * self.gamma, -self.kv / self.km
 
     def initial_state(self, measurement: Measurement, u_applied: float) -> Vector:
-        """``xi`` restarts at the quasi-static balance of the measured state under ``u_applied``."""
+        """``xi`` at the measured state's quasi-static balance under ``u_applied``, or at 0."""
+        if self.estimate_start == "zero":
+            return np.zeros(1)
         return np.array([u_applied - self.k / self.n * measurement.theta])
 
     def output(self, x: Vector, measurement: Measurement, reference: Reference) -> ControlOutput:

@@ -385,7 +385,8 @@ class ControlService:
         if op == "controller":
             update = ControllerUpdate.model_validate(args)
             try:
-                warnings = daemon.set_controller(update.kind, dict(update.gains), client)
+                warnings = daemon.set_controller(update.kind, dict(update.gains), client,
+                                                 settings=dict(update.settings))
             except ControllerRejected as exc:
                 raise _Refusal(422, {"field": exc.field, "message": str(exc)}) from exc
             return {"controller": controller_json(daemon), "warnings": warnings}
@@ -426,7 +427,8 @@ class ControlService:
         metadata = {
             "profile": daemon.profile.name, "tier": daemon.profile.tier,
             "simulated": daemon.rig.simulated, "labd_version": __version__,
-            "controller": {"kind": daemon.controller.kind, "gains": daemon.controller.gains()},
+            "controller": {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
+                           "settings": daemon.controller.settings()},
             "setpoint": {"theta_rad": daemon.setpoint.theta_rad,
                          "phi_rad": daemon.setpoint.phi_rad},
             "client": client,
@@ -525,7 +527,7 @@ class _Refusal(Exception):
 def controller_json(daemon: Daemon) -> dict[str, Any]:
     """The active law, its gains and its stability warnings."""
     return {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
-            "warnings": daemon.warnings}
+            "settings": daemon.controller.settings(), "warnings": daemon.warnings}
 
 
 def ask_control(socket_path: Path, op: str, client: str | None = None,

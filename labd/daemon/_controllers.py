@@ -17,7 +17,13 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from labd.control import Controller, ControlOutput, analyse_loop, check_stability
+from labd.control import (
+    ESTIMATE_STARTS,
+    Controller,
+    ControlOutput,
+    analyse_loop,
+    check_stability,
+)
 from labd.core import Measurement, Reference
 from labd.model import Chain, ChamberLimits, Disturbance, Vector
 from labd.scenarios import ControllerSection
@@ -42,16 +48,48 @@ class ControllerRejected(ValueError):
         self.field = field
 
 
+# -- law settings (issue 17): named choices that are not gains --------------------------------
+
+#: Settings each law accepts, and their values (the first is the default).
+SETTING_VALUES: dict[str, dict[str, tuple[str, ...]]] = {
+    "compact": {"estimate_start": ESTIMATE_STARTS},
+    "energy_shaping": {},
+    "pid": {},
+    "open_loop": {},
+}
+
+
+def check_settings(kind: str, settings: dict[str, str]) -> None:
+    """Refuse a setting the law does not have, or a value it does not know."""
+    known = SETTING_VALUES.get(kind, {})
+    for name, value in settings.items():
+        if name not in known:
+            offered = ", ".join(known) if known else "none"
+            raise ControllerRejected(f"settings.{name}", f"the {kind} law has no setting "
+                                     f"{name!r} (its settings: {offered})")
+        if value not in known[name]:
+            raise ControllerRejected(f"settings.{name}", f"{name} must be one of "
+                                     f"{', '.join(known[name])}, got {value!r}")
+
+# ---------------------------------------------------------------------------------------------
+
+
 def build_controller(
-    kind: str, gains: dict[str, float], chain: Chain, *, full_state: bool
+    kind: str, gains: dict[str, float], chain: Chain, *, full_state: bool,
+    settings: dict[str, str] | None = None,
 ) -> Controller:
-    """The controller for ``kind`` with ``gains``; the plant model is the profile's chain."""
+    """The controller for ``kind`` with ``gains``; the plant model is the profile's chain.
+
+    ``settings`` are the law's named choices that are not gains (:data:`SETTING_VALUES`).
+    """
     if kind not in GAIN_NAMES:
         raise ControllerRejected("kind", f"unknown controller kind {kind!r}")
     unknown = sorted(set(gains) - set(GAIN_NAMES[kind]))
     if unknown:
         raise ControllerRejected(f"gains.{unknown[0]}",
                                  f"the {kind} law has no gain {unknown[0]!r}")
+    settings = dict(settings or {})
+    check_settings(kind, settings)
     if kind == "open_loop":
         return OpenLoopPressures.from_gains(gains)
     if kind == "energy_shaping" and not full_state:
@@ -59,7 +97,7 @@ def build_controller(
             "kind", "law (10)+(26) needs the full state (q, p), which only a simulated plant has; "
             "use the compact law (29) on the bench")
     check_gains(kind, gains)
-    values: dict[str, Any] = {"kind": kind, **gains}
+    values: dict[str, Any] = {"kind": kind, **gains, **settings}
     if kind == "compact" and "n" in values:
         number = float(values["n"])
         if not number.is_integer():

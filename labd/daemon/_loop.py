@@ -317,20 +317,24 @@ class Daemon:
         return list(cached[1])
 
     def set_controller(self, kind: str, gains: dict[str, float],
-                       client: str | None = None) -> list[str]:
-        """Switch law or gains between ticks; returns the stability warnings.
+                       client: str | None = None, *,
+                       settings: dict[str, str] | None = None) -> list[str]:
+        """Switch law, gains or settings between ticks; returns the stability warnings.
 
         Raises ``ControllerRejected`` (nothing changes). While RUNNING the new law starts
-        bumplessly from the measured state and the input being applied.
+        from the measured state and the input being applied (bumplessly, unless a setting
+        such as (29)'s ``estimate_start = "zero"`` says otherwise; the limits still apply).
         """
         controller = build_controller(kind, gains, self.chain,
-                                      full_state=self.rig.simulated and self.rig.joints > 0)
+                                      full_state=self.rig.simulated and self.rig.joints > 0,
+                                      settings=settings)
         warnings = self._controller_warnings(controller, self.setpoint.theta_rad)
         if self.state is State.RUNNING:
             controller.reset(self._measurement(), u_applied=self._u_applied)
         self.controller = controller
         self.warnings = warnings + open_loop_warnings(controller, self.limits)
         self._event("controller", {"kind": kind, "gains": controller.gains(),
+                                   "settings": controller.settings(),
                                    "warnings": self.warnings}, client)
         return self.warnings
 

@@ -60,16 +60,21 @@ class SetpointUpdate(_Strict):
 
 
 class ControllerUpdate(_Strict):
-    """``PUT /api/controller``: the law and its gains by the paper's names."""
+    """``PUT /api/controller``: the law, its gains by the paper's names, and its settings.
+
+    ``settings`` are named choices that are not gains, e.g. ``{"estimate_start": "zero"}``
+    for law (29) (the daemon refuses names and values a law does not have).
+    """
 
     kind: Literal["compact", "energy_shaping", "pid", "open_loop"]
     gains: dict[str, Finite] = Field(default_factory=dict)
+    settings: dict[str, Annotated[str, Field(max_length=64)]] = Field(default_factory=dict)
 
-    @field_validator("gains")
+    @field_validator("gains", "settings")
     @classmethod
-    def _text_names(cls, gains: dict[str, float]) -> dict[str, float]:
-        _require_utf8(gains)  # an unknown gain's name is echoed in the 422
-        return gains
+    def _text_names(cls, values: dict[str, Any]) -> dict[str, Any]:
+        _require_utf8(values)  # an unknown name (or setting's value) is echoed in the 422
+        return values
 
 
 class DisturbanceUpdate(_Strict):

@@ -79,6 +79,9 @@ class ControllerSection(_Strict):
     Kp: NonNegative | None = None
     Kv: NonNegative | None = None
     Ki: NonNegative | None = None
+    #: Law (29) only: where xi starts at arming, ``"bumpless"`` (the daemon's default: the
+    #: rest pose's balance) or ``"zero"`` (the estimate learns the weight from 0).
+    estimate_start: Literal["bumpless", "zero"] | None = None
 
     @model_validator(mode="after")
     def _gains_of_the_law(self) -> ControllerSection:
@@ -91,7 +94,13 @@ class ControllerSection(_Strict):
                  if name not in mine and getattr(self, name) is not None]
         if other:
             raise ValueError(f"the {self.kind} law has no {other[0]}")
+        if self.kind != "compact" and self.estimate_start is not None:
+            raise ValueError(f"the {self.kind} law has no estimate_start (law (29)'s setting)")
         return self
+
+    def settings(self) -> dict[str, str]:
+        """The daemon's law settings (``estimate_start`` if the file names it)."""
+        return {} if self.estimate_start is None else {"estimate_start": self.estimate_start}
 
     def si_gains(self) -> dict[str, float]:
         """The daemon's gains (SI): N mm gains times 1e-3; km, alpha, n as they are."""

@@ -100,7 +100,8 @@ def run_experiment(experiment: Experiment, name: str = "") -> ExperimentResult:
             "up" if mounting.gravity == "against_bending" else "down"))
     daemon = Daemon(profile, rig, clock=clock)
     law = experiment.controller
-    daemon.set_controller(law.kind, law.si_gains(), client="experiment")
+    daemon.set_controller(law.kind, law.si_gains(), client="experiment",
+                          settings=law.settings())
     protocol, load = experiment.protocol, experiment.load
     steps: list[StepTrace] = []
     for theta_d in protocol.setpoints_rad:

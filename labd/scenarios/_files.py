@@ -17,6 +17,7 @@ from labd.control import (
     CompactController,
     Controller,
     EnergyShapingController,
+    EstimateStart,
     OutputLimits,
     PIDController,
 )
@@ -105,6 +106,8 @@ class ControllerSection(_Strict):
     D0: NonNegative | None = None
     u_min: float = 0.0
     u_max: float = math.inf
+    #: Law (29) only: where xi starts (``labd.control.CompactController``; issue 17).
+    estimate_start: EstimateStart = "bumpless"
 
     @model_validator(mode="after")
     def _gains_present(self) -> ControllerSection:
@@ -118,6 +121,9 @@ class ControllerSection(_Strict):
             raise ValueError(f"the {self.kind} law needs {', '.join(missing)}")
         if math.isnan(self.u_min) or math.isnan(self.u_max) or self.u_min > self.u_max:
             raise ValueError("u_min must not exceed u_max")
+        if self.kind != "compact" and self.estimate_start != "bumpless":
+            raise ValueError(f"estimate_start is a setting of the compact law (29); the "
+                             f"{self.kind} law's state always starts at zero")
         return self
 
     def build(self, plant: Chain, disturbance: Disturbance) -> Controller:
@@ -134,6 +140,7 @@ class ControllerSection(_Strict):
             return CompactController(
                 k=model.stiffness, D0=model.damping, kv=self.kv, kp=self.kp, km=self.km,
                 alpha=self.alpha, n=self.n, gamma=self.gamma, limits=limits,
+                estimate_start=self.estimate_start,
             )
         if self.estimator == "structured" and disturbance.kind == "none":
             raise ValueError("the structured estimate (5) needs a disturbance kind for f")
