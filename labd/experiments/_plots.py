@@ -29,7 +29,8 @@ def _label(result: ExperimentResult) -> str:
     law = result.experiment.controller
     if law.kind == "pid":
         return f"PID Kp={law.Kp:g} Ki={law.Ki:g}"
-    return f"(29) kp={law.kp:g} alpha={law.alpha:g} n={law.n}"
+    start = f" xi from {law.estimate_start}" if law.estimate_start == "zero" else ""
+    return f"(29) kp={law.kp:g} alpha={law.alpha:g} n={law.n}{start}"
 
 
 def plot_panel(title: str, results: list[ExperimentResult], path: Path) -> None:

@@ -113,3 +113,31 @@ def test_the_experiment_runs_through_the_state_machine() -> None:
     reached = step.t[np.nonzero(step.theta >= step.theta_d)[0][0]]
     assert step.attached_s == pytest.approx(reached)
     assert step.t.size == round(experiment.protocol.step_s / 0.025)
+
+
+def test_u_tilde_zero_holds_xi_at_zero_and_leaves_a_large_error() -> None:
+    # The paper's "u~ = 0": the compensation removed. A zero start with alpha = 0 holds xi at
+    # 0; the daemon's bumpless start would hold it at the rest pose's weight instead.
+    experiment = load_experiment(experiments_dir() / "fig9_no_compensation.toml")
+    assert experiment.controller.settings() == {"estimate_start": "zero"}
+    short = experiment.model_copy(update={"protocol": experiment.protocol.model_copy(
+        update={"step_s": 6.0, "late_window_s": 1.0})})
+    result = run_experiment(short, "fig9_no_compensation")
+    step = result.steps[0]
+    assert np.all(step.estimate == 0.0)
+    assert result.summary["final_error_pct"] > 20.0
+    bumpless = short.model_copy(update={"controller": short.controller.model_copy(
+        update={"estimate_start": None})})
+    assert run_experiment(bumpless, "bumpless").summary["final_error_pct"] < 5.0
+
+
+def test_estimate_start_is_a_setting_of_law_29_only(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    pid = SHORT.replace('kind = "compact"\nkv = 1.0\nkp = 0.025\nkm = 20.0\nalpha = 10.0\nn = 3',
+                        'kind = "pid"\nKp = 0.5\nKv = 0.05\nKi = 5.0\nestimate_start = "zero"')
+    (tmp_path / "pid.toml").write_text(pid)
+    assert main(["reproduce", "--experiments", "--scenarios", str(tmp_path)]) == 2
+    assert "controller: the pid law has no estimate_start" in capsys.readouterr().err
+    (tmp_path / "pid.toml").write_text(SHORT.replace("n = 3", 'n = 3\nestimate_start = "warm"'))
+    assert main(["reproduce", "--experiments", "--scenarios", str(tmp_path)]) == 2
+    assert "controller.estimate_start" in capsys.readouterr().err
