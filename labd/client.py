@@ -380,14 +380,15 @@ class LabdClient:
         """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
         return self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
-    def set_controller(self, kind: str, settings: Mapping[str, str] | None = None,
+    def set_controller(self, kind: str, settings: Mapping[str, str] | None = None, /,
                        **gains: float) -> list[str]:
         """Switch to law ``kind`` with gains by the paper's names; returns stability warnings.
 
         ``compact``: ``kv, kp, km, alpha, n, gamma``; ``energy_shaping``: ``kv, kp, km,
         alpha, gamma``; ``pid``: ``Kp, Kv, Ki``; ``open_loop``: ``p1, p2, p3`` [bar].
-        ``settings``: choices that are not gains, e.g. ``{"estimate_start": "zero"}`` for
-        ``compact`` (where xi starts: ``"bumpless"``, the default, or ``"zero"``).
+        ``settings`` (positional): choices that are not gains, e.g.
+        ``set_controller("compact", {"estimate_start": "zero"}, kv=1e-3, ...)`` (where xi
+        starts: ``"bumpless"``, the default, or ``"zero"``).
         """
         return self._do(_Calls.controller(kind, gains, settings))
 
@@ -615,7 +616,7 @@ class AsyncLabdClient:
         """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
         return await self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
-    async def set_controller(self, kind: str, settings: Mapping[str, str] | None = None,
+    async def set_controller(self, kind: str, settings: Mapping[str, str] | None = None, /,
                              **gains: float) -> list[str]:
         """Switch law or gains (see :meth:`LabdClient.set_controller`); returns warnings."""
         return await self._do(_Calls.controller(kind, gains, settings))

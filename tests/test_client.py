@@ -107,6 +107,20 @@ def test_controller_changes_return_the_stability_warnings(lab: LabdClient) -> No
     assert lab.status()["controller"]["gains"] == before["gains"]
 
 
+def test_law_settings_go_with_the_gains_and_a_bad_one_changes_nothing(lab: LabdClient) -> None:
+    before = lab.status()["controller"]
+    assert before["settings"] == {"estimate_start": "bumpless"}
+    lab.set_controller("compact", {"estimate_start": "zero"}, **before["gains"])
+    zero = lab.status()["controller"]
+    assert zero["settings"] == {"estimate_start": "zero"} and zero["gains"] == before["gains"]
+    with pytest.raises(LabdAPIError) as caught:
+        lab.set_controller("compact", {"estimate_start": "soon"}, **before["gains"])
+    assert caught.value.status_code == 422 and "settings.estimate_start" in str(caught.value)
+    assert lab.status()["controller"] == zero
+    lab.set_controller(before["kind"], before["settings"], **before["gains"])
+    assert lab.status()["controller"]["settings"] == before["settings"]
+
+
 def test_waiting_on_a_halted_daemon_fails_fast(lab: LabdClient) -> None:
     lab.estop()
     with pytest.raises(LabdStateError, match="ESTOP"):
