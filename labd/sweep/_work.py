@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 from labd.control import check_stability
 from labd.scenarios import Scenario, run_scenario, summarise
-from labd.sweep._batched import batchable, integrate_pid_batch
+from labd.sweep._batched import batchable, integrate_pid_batch, plant_chain
 from labd.sweep._spec import Variant
 
 Engine = Literal["auto", "scenario"]
@@ -119,7 +119,7 @@ def _run_batch(variants: list[Variant], worker: str) -> list[dict[str, Any]]:
             continue
         scenario = variant.scenario
         summary = summarise(outcome.trajectory, scenario.setpoint.theta,
-                            scenario.plant.chain(), scenario.disturbance.disturbance())
+                            plant_chain(scenario), scenario.disturbance.disturbance())
         summary["steps"] = outcome.steps
         status, message = _status_of(summary)
         rows.append(_row(variant, BATCHED_ENGINE, status, message, summary, wall, worker))
