@@ -8,6 +8,7 @@ from labd.sweep._batched import (
     integrate_pid_batch,
 )
 from labd.sweep._map import write_map
+from labd.sweep._ros4 import warm
 from labd.sweep._runner import (
     FINISHED,
     Progress,
@@ -39,5 +40,6 @@ __all__ = [
     "plan_chunks",
     "run_chunk",
     "run_sweep",
+    "warm",
     "write_map",
 ]

@@ -451,7 +451,7 @@ def integrate_variants(
         diverged_at[b] = _variant(n, coupling[b], lengths[b], arm[b], par[b], kind, grids[b],
                                   sizes[b], duration, rtol, atol, max_step, first_step, bound,
                                   samples[b], outputs[b], counts[b])
-    return B
+    return int(B)
 
 
 def warm() -> None:

@@ -24,6 +24,7 @@ from typing import Any, TextIO
 
 from labd.core import ConfigError
 from labd.sweep._batched import batch_key, batchable
+from labd.sweep._ros4 import warm
 from labd.sweep._spec import SweepSpec, Variant
 from labd.sweep._work import Engine, run_chunk
 
@@ -198,6 +199,8 @@ def run_local(chunks: list[list[Variant]], workers: int, engine: Engine,
         for chunk in chunks:
             on_rows(run_chunk(chunk, engine))
         return
+    if any(batchable(chunk[0].scenario) for chunk in chunks if chunk):
+        warm()  # the compiled integrator loaded once, here: the forked workers inherit it
     pool = multiprocessing.get_context("fork").Pool(min(workers, len(chunks)),
                                                      initializer=_quiet_sigint)
     try:
