@@ -20,6 +20,7 @@ from labd.sweep import SweepSpec, integrate_pid_batch, paper_verdict, parse_set
 
 FIG2_PID = paper_scenarios_dir() / "fig2b_pid_ki10.toml"
 FIG2_ES = paper_scenarios_dir() / "fig2a_es_alpha10.toml"
+FIG4_PID_GRAVITY = paper_scenarios_dir() / "fig4b_pid_gravity_down.toml"
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -119,6 +120,30 @@ def test_batched_pid_matches_the_per_variant_reference() -> None:
         theta_d = scenario.setpoint.theta
         peak = (trajectory.theta.max() - theta_d) / theta_d * 100
         assert abs(max(peak, 0) - reference.summary["overshoot_pct"]) < 0.01
+
+
+@pytest.mark.parametrize(("base", "change", "u_tolerance"), [
+    # The chain's weight (x10), hanging down. Its first samples come from a cubic over steps
+    # that grew from 1e-4 s, through points bunched near t = 0: theta_dot is 0.6 % (0.08
+    # rad/s) off at t = 0.02 s, and with it u (Kv = 0.2); theta and q are not.
+    (FIG4_PID_GRAVITY, {}, 2e-2),
+    (FIG2_PID, {"disturbance": {"kind": "tip_force", "value": -5.0, "onset_s": 0.5}}, 1e-2),
+    (FIG2_PID, {"plant": {"n": 6}}, 1e-2),  # another model size: 13 states
+])
+def test_batched_pid_matches_the_reference_for_every_disturbance_and_size(
+        base, change, u_tolerance) -> None:
+    """The compiled integrator's other branches: gravity and tip-force loads, n = 6."""
+    scenario = load_scenario(base).model_copy(update={"duration_s": 2.0})
+    update = {name: getattr(scenario, name).model_copy(update=values)
+              for name, values in change.items()}
+    scenario = scenario.model_copy(update=update)
+    (outcome,) = integrate_pid_batch([scenario])
+    reference = run_scenario(scenario.model_copy(update={"solver": "radau"})).trajectory
+    assert outcome.trajectory is not None
+    assert outcome.trajectory.t.size == reference.t.size
+    assert np.max(np.abs(outcome.trajectory.theta - reference.theta)) < 5e-5
+    assert np.max(np.abs(outcome.trajectory.q - reference.q)) < 5e-5
+    assert np.max(np.abs(outcome.trajectory.u - reference.u)) < u_tolerance
 
 
 def test_a_runaway_variant_is_marked_diverged_and_the_sweep_still_succeeds(tmp_path) -> None:
