@@ -33,7 +33,8 @@ def _compiled(function: _Function) -> _Function:
 
 
 def _inlined(function: _Function) -> _Function:
-    # Compiled into each caller: a call passing a dozen arrays costs as much as the body.
+    # Compiled into each caller: a call passing a dozen arrays cost as much as the right-hand
+    # side's body (1.46 against 1.20 ms of CPU a variant; 4 times the compile time).
     return cast(_Function, numba.njit(cache=True, nogil=True, inline="always")(function))
 
 
@@ -221,7 +222,7 @@ def _lu_factor(A: Array, pivots: npt.NDArray[np.int64]) -> bool:
     return True
 
 
-@_inlined
+@_compiled
 def _stage(
     n: int, c: float, LU: Array, pivots: npt.NDArray[np.int64], cM_Q: Array, cI_Jqq: Array,
     M: Array, g: float, integrating: float, r: Array, k: Array, z: Array,
@@ -312,17 +313,18 @@ def _variant(
     t, h = 0.0, first_step
     samples[0, :] = y
     next_sample = 1
-    steps, rejected, evaluations = 0, 0, 1
+    steps, rejected, evaluations = 0, 0, 0
     on = t >= onset - 1e-12
-    g, integrating = _rates(n, coupling, lengths, arm, par, kind, y, on, True, f0, M, Q,
-                                  L, S, v)
+    g, integrating = 0.0, 0.0
     jacobian_current = False
     last_rejected = False
     diverged_at = np.nan
     while True:
         stop = duration if on else onset
         step = min(h, stop - t)
-        if not jacobian_current:  # forward differences of the q columns, one rhs each
+        if not jacobian_current:  # f, M, Q at the step's start; the q columns by differences
+            g, integrating = _rates(n, coupling, lengths, arm, par, kind, y, on, True, f0, M, Q,
+                                    L, S, v)
             for j in range(n):
                 delta = 1.5e-8 * max(abs(y[j]), 1e-3)
                 trial[:] = y
@@ -331,7 +333,7 @@ def _variant(
                        Q_scratch, L, S, v)
                 for row in range(2 * n):
                     J[row, j] = (F[row] - f0[row]) / delta
-            evaluations += n
+            evaluations += n + 1
             jacobian_current = True
         c = 1.0 / (step * _GAMMA)
         for i in range(n):
@@ -408,9 +410,6 @@ def _variant(
                 factor = 1e-4 / step
             y[:] = y_new
             t, on = t_new, on_next
-            g, integrating = _rates(n, coupling, lengths, arm, par, kind, y, on, True, f0,
-                                          M, Q, L, S, v)
-            evaluations += 1
             jacobian_current = False
         else:
             rejected += 1
