@@ -55,6 +55,7 @@ STATUS_OK, STATUS_NOT_FINITE, STATUS_JOINT, STATUS_THETA, STATUS_STEPS, STATUS_S
 # Active set: which side of the limits u is on, and whether the PID's integral is frozen.
 _SAT_NONE, _SAT_LOW, _SAT_HIGH = 0, 1, 2
 _FROZEN = 3  # added to the saturation side
+_SLIDING = 6  # added to the saturation side: the PID sliding along that limit (Filippov)
 _FREE = -1  # no forced mode: decide from the state
 
 
@@ -159,10 +160,26 @@ def _lu_solve(LU: Matrix, pivots: npt.NDArray[np.int64], b: Vector) -> None:
         b[i] = acc / LU[i, i]
 
 
+@_compiled
+def _cholesky_resolve(L: Matrix, b: Vector, out: Vector) -> None:
+    """``out = A^-1 b`` from the lower factor ``_cholesky_solve`` left in ``L``."""
+    n = b.size
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * out[k]
+        out[i] = acc / L[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = out[i]
+        for k in range(i + 1, n):
+            acc -= L[k, i] * out[k]
+        out[i] = acc / L[i, i]
+
+
 # Rows of the scratch array ``S`` (shape (ROWS, n)) that ``rates`` works in.
-_QDOT, _VQ, _PHI, _F, _DIST, _W, _SW = range(7)
-SCRATCH_ROWS = 7
-TERMS_SIZE = 6
+_QDOT, _VQ, _PHI, _F, _DIST, _W, _SW, _R1, _R2 = range(9)
+SCRATCH_ROWS = 9
+TERMS_SIZE = 7
 
 
 @_compiled
@@ -173,10 +190,12 @@ def rates(
 ) -> int:
     """``ydot`` of the closed loop into ``out``; returns the active set it used.
 
-    ``terms`` (``TERMS_SIZE``) receives ``[u, theta_dot, term1, term2, term3, estimate]``, the
-    law's named parts as ``labd.control`` reports them; ``S`` (``SCRATCH_ROWS`` x n) and ``A``
-    (n x n) are scratch. ``forced_mode = -1`` decides the saturation side and the anti-windup
-    switch from the state; any other value holds them (for the Jacobian).
+    ``terms`` (``TERMS_SIZE``) receives ``[u, theta_dot, term1, term2, term3, estimate, v]``,
+    the law's named parts as ``labd.control`` reports them and its output before the limits;
+    ``S`` (``SCRATCH_ROWS`` x n) and ``A`` (n x n) are scratch. ``forced_mode = -1`` decides
+    the saturation side and the anti-windup switch from the state; any other value holds them
+    (a step's mode). ``_SLIDING + side`` is the PID sliding along that limit: ``u`` held there
+    and the integral moving at Filippov's equivalent rate, the one that keeps ``v`` on it.
     """
     n = ipar[I_N]
     law = ipar[I_LAW]
@@ -285,6 +304,9 @@ def rates(
         if law == LAW_PID and side != _SAT_NONE:
             error = theta_d - theta
             frozen = (side == _SAT_HIGH and error > 0) or (side == _SAT_LOW and error < 0)
+    elif forced_mode >= _SLIDING:
+        side = forced_mode - _SLIDING
+        frozen = False
     else:
         side = forced_mode % _FROZEN
         frozen = forced_mode >= _FROZEN
@@ -304,7 +326,25 @@ def rates(
         pushed = d0 * disturbance[i] if d0 != 0.0 else 0.0
         out[n + i] = vq[i] - k * y[i] - damping * qdot[i] + u - pushed
     # The law's own states.
-    if law == LAW_PID:
+    if law == LAW_PID and forced_mode >= _SLIDING:
+        # On the surface v = limit, z = (limit - Kp e + Kv theta_dot) / Ki, so
+        # zdot = (Kp theta_dot + Kv theta_ddot) / Ki, theta_ddot = 1^T M^-1 (pdot - Mdot qdot).
+        # Mdot qdot = T^T (Cdot w), (Cdot w)_i = -sum_j c_ij sin(phi_i - phi_j) (w_i - w_j) w_j.
+        r, x = S[_R1], S[_R2]
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += coupling[i, j] * np.sin(phi[i] - phi[j]) * (w[i] - w[j]) * w[j]
+            sw[i] = -acc
+        _reverse_cumsum(sw, r)
+        for i in range(n):
+            r[i] = out[n + i] - r[i]
+        _cholesky_resolve(A, r, x)
+        theta_ddot = 0.0
+        for i in range(n):
+            theta_ddot += x[i]
+        out[2 * n] = (fpar[F_PID_KP] * theta_dot + fpar[F_PID_KV] * theta_ddot) / fpar[F_PID_KI]
+    elif law == LAW_PID:
         out[2 * n] = 0.0 if frozen else theta_d - theta
     elif law == LAW_LAGGED:
         out[2 * n] = (fpar[F_U] - y[2 * n]) / fpar[F_LAG]
@@ -331,6 +371,9 @@ def rates(
     terms[3] = term2
     terms[4] = term3
     terms[5] = estimate
+    terms[6] = v
+    if forced_mode >= _SLIDING:
+        return forced_mode
     return side + (_FROZEN if frozen else 0)
 
 
@@ -383,13 +426,131 @@ def integrate(
 
 
 @_compiled
+def _validity(
+    mode: int, y: Vector, ydot: Vector, terms: Vector, ipar: npt.NDArray[np.int64],
+    fpar: Vector, g: Vector,
+) -> None:
+    """The two switching functions of ``mode`` at ``y`` into ``g``: positive while it holds.
+
+    ``ydot`` and ``terms`` are ``rates(y)`` in that mode. Free: ``v - lower``, ``upper - v``.
+    Saturated: how far ``v`` is past the limit, and (PID) the anti-windup condition's sign.
+    Sliding: ``zdot`` strictly between the two sides' integral rates, 0 (frozen) and ``e``.
+    """
+    n = ipar[I_N]
+    v = terms[6]
+    lower, upper = fpar[F_LOWER], fpar[F_UPPER]
+    theta = 0.0
+    for i in range(n):
+        theta += y[i]
+    e = fpar[F_THETA_D] - theta
+    g[0] = np.inf
+    g[1] = np.inf
+    if mode >= _SLIDING:
+        sigma = 1.0 if mode - _SLIDING == _SAT_HIGH else -1.0
+        zdot = ydot[2 * n]
+        g[0] = sigma * zdot
+        g[1] = sigma * (e - zdot)
+        return
+    side = mode % _FROZEN
+    if side == _SAT_NONE:
+        if lower > -np.inf:
+            g[0] = v - lower
+        if upper < np.inf:
+            g[1] = upper - v
+        return
+    g[0] = lower - v if side == _SAT_LOW else v - upper
+    if ipar[I_LAW] == LAW_PID:
+        pushing = e if side == _SAT_HIGH else -e  # > 0: the error pushes further in: frozen
+        g[1] = pushing if mode >= _FROZEN else -pushing
+
+
+@_compiled
+def _surface_mode(
+    side: int, from_saturated: bool, y: Vector, active: bool, coupling: Matrix,
+    lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector, scratch: Vector,
+    terms: Vector, S: Matrix, A: Matrix,
+) -> int:
+    """The mode after reaching the limit ``side`` at ``y`` (``v`` on it), from either side.
+
+    Where the PID's integral freezes on the saturated side, the vector field jumps there: if
+    both sides' fields point into the surface (Filippov's equivalent integral rate lies
+    strictly between theirs), the loop slides along it; else it goes where they point. Where
+    the field is continuous (only ``u``'s slope changes), the state simply crosses.
+    """
+    n = ipar[I_N]
+    theta = 0.0
+    for i in range(n):
+        theta += y[i]
+    e = fpar[F_THETA_D] - theta
+    sigma = 1.0 if side == _SAT_HIGH else -1.0
+    frozen = ipar[I_LAW] == LAW_PID and sigma * e > 0.0
+    if frozen and fpar[F_PID_KI] > 0.0:
+        rates(y, active, coupling, lengths, arm, ipar, fpar, _SLIDING + side, scratch, terms,
+              S, A)
+        zdot = scratch[2 * n]
+        if sigma * zdot > 0.0 and sigma * (e - zdot) > 0.0:
+            return _SLIDING + side
+        if sigma * zdot <= 0.0:
+            return side + _FROZEN
+        return _SAT_NONE
+    if from_saturated:
+        return _SAT_NONE
+    return side + (_FROZEN if frozen else 0)
+
+
+@_compiled
+def _next_mode(
+    mode: int, which: int, y: Vector, active: bool, coupling: Matrix, lengths: Vector,
+    arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector, scratch: Vector, terms: Vector,
+    S: Matrix, A: Matrix,
+) -> int:
+    """The mode after ``mode``'s switching function ``which`` (``_validity``) reached zero."""
+    if mode >= _SLIDING:
+        side = mode - _SLIDING
+        return side + _FROZEN if which == 0 else _SAT_NONE
+    side = mode % _FROZEN
+    if side == _SAT_NONE:
+        side = _SAT_LOW if which == 0 else _SAT_HIGH
+        return _surface_mode(side, False, y, active, coupling, lengths, arm, ipar, fpar,
+                             scratch, terms, S, A)
+    if which == 0:
+        return _surface_mode(side, True, y, active, coupling, lengths, arm, ipar, fpar,
+                             scratch, terms, S, A)
+    return side if mode >= _FROZEN else side + _FROZEN
+
+
+@_compiled
+def _onto_surface(y: Vector, side: int, theta_dot: float, ipar: npt.NDArray[np.int64],
+                  fpar: Vector) -> None:
+    """Set the PID's integral so that ``v`` is exactly on the limit ``side`` (no drift off)."""
+    n = ipar[I_N]
+    theta = 0.0
+    for i in range(n):
+        theta += y[i]
+    limit = fpar[F_UPPER] if side == _SAT_HIGH else fpar[F_LOWER]
+    y[2 * n] = (limit - fpar[F_PID_KP] * (fpar[F_THETA_D] - theta)
+                + fpar[F_PID_KV] * theta_dot) / fpar[F_PID_KI]
+
+
+#: Consecutive switches without the time advancing after which a step is taken in the mode the
+#: state itself says (a grazing contact can make the switching logic go back and forth).
+_MAX_STILL_SWITCHES = 8
+
+
+@_compiled
 def _integrate_into(
     Y: Matrix, R: Matrix,
     coupling: Matrix, lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector,
     y0: Vector, grid: Vector, rtol: float, atol: Vector, max_step: float,
     joint_limit: float, theta_limit: float, theta_grace: float, max_steps: int, h0: float,
 ) -> tuple[int, int, float, int, int, int, float]:
-    """``integrate`` writing its samples into ``Y`` and ``R`` (NaN-filled, one row a sample)."""
+    """``integrate`` writing its samples into ``Y`` and ``R`` (NaN-filled, one row a sample).
+
+    Every step runs in one mode (limit side, anti-windup state, or sliding), so each stage and
+    the Jacobian see the same smooth field. After a step, a switching function of the mode
+    that changed sign is located on the step's interpolant (bisection), the step is cut
+    there, and the next mode is decided at the switch (``_next_mode``).
+    """
     n = ipar[I_N]
     size = y0.size
     samples = grid.size
@@ -399,11 +560,13 @@ def _integrate_into(
     S = np.zeros((SCRATCH_ROWS, n))
     A = np.zeros((n, n))
     terms = np.zeros(TERMS_SIZE)
-    f0, f1, f_end = np.empty(size), np.empty(size), np.empty(size)
+    f0, f1, f_end, f_start = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     k1, k2, k3, k4 = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     trial, y_new, y_sample = np.empty(size), np.empty(size), np.empty(size)
+    scratch = np.empty(size)
     J, W = np.empty((size, size)), np.empty((size, size))
     pivots = np.zeros(size, dtype=np.int64)
+    g_end, g_probe = np.empty(2), np.empty(2)
     y = y0.copy()
     evaluations, accepted, rejected = 0, 0, 0
     status, t_status = STATUS_OK, grid[0]
@@ -414,14 +577,24 @@ def _integrate_into(
     reached = -1
     next_sample = 0
     t_prev, h_taken = t, 1.0
+    mode = rates(y, has_disturbance and t >= onset, coupling, lengths, arm, ipar, fpar, _FREE,
+                 f0, terms, S, A)
+    evaluations += 1
+    step_mode = mode  # the mode of the last accepted step (its interpolant's samples)
+    f0_ready = False  # f0 already holds rates(y) in this mode and disturbance state
+    f0_active = False
+    still_switches = 0
     while status == STATUS_OK:
         # Samples at or before t: the first one, then those inside the last accepted step.
         while next_sample < samples and grid[next_sample] <= t + 1e-12 * max(1.0, abs(t)):
             ts = grid[next_sample]
+            sample_mode = step_mode
             if next_sample == 0 or ts >= t:
                 y_sample[:] = y
+                sample_mode = mode
             else:
-                _hermite(trial, f0, y, f_end, h_taken, (ts - t_prev) / h_taken, y_sample)
+                _hermite(trial, f_start, y_new, f_end, h_taken, (ts - t_prev) / h_taken,
+                         y_sample)
             if not np.all(np.isfinite(y_sample)):
                 status, t_status = STATUS_NOT_FINITE, ts
                 break
@@ -441,7 +614,8 @@ def _integrate_into(
             else:
                 theta_out_since = np.nan
             active = has_disturbance and ts >= onset
-            rates(y_sample, active, coupling, lengths, arm, ipar, fpar, _FREE, f1, terms, S, A)
+            rates(y_sample, active, coupling, lengths, arm, ipar, fpar, sample_mode, f1, terms,
+                  S, A)
             evaluations += 1
             Y[next_sample] = y_sample
             R[next_sample] = terms
@@ -458,8 +632,16 @@ def _integrate_into(
         if span - h_step < 1e-12 * max(1.0, abs(land)):
             h_step = span
         active = has_disturbance and t + 0.5 * h_step >= onset
-        mode = rates(y, active, coupling, lengths, arm, ipar, fpar, _FREE, f0, terms, S, A)
-        # Jacobian by forward differences, the active set held.
+        if not (f0_ready and f0_active == active):
+            if mode >= _SLIDING and f0_active != active:
+                # The disturbance switched on: does the loop still slide?
+                mode = _surface_mode(mode - _SLIDING, False, y, active, coupling, lengths, arm,
+                                     ipar, fpar, scratch, terms, S, A)
+                evaluations += 1
+            rates(y, active, coupling, lengths, arm, ipar, fpar, mode, f0, terms, S, A)
+            evaluations += 1
+        f0_active = active
+        # Jacobian by forward differences, in the step's mode.
         for j in range(size):
             delta = 1.4901161193847656e-08 * max(abs(y[j]), 1e-3)
             saved = y[j]
@@ -468,7 +650,7 @@ def _integrate_into(
             y[j] = saved
             for r in range(size):
                 J[r, j] = (f1[r] - f0[r]) / delta
-        evaluations += size + 1
+        evaluations += size
         while True:
             if accepted + rejected >= max_steps:
                 status, t_status = STATUS_STEPS, t
@@ -488,13 +670,13 @@ def _integrate_into(
             _lu_solve(W, pivots, k2)
             for r in range(size):
                 trial[r] = y[r] + 2.0 * k1[r]
-            rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1, terms, S, A)
+            rates(trial, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
             for r in range(size):
                 k3[r] = f1[r] + (k1[r] - k2[r]) / h_step
             _lu_solve(W, pivots, k3)
             for r in range(size):
                 trial[r] = y[r] + 2.0 * k1[r] + k3[r]
-            rates(trial, active, coupling, lengths, arm, ipar, fpar, _FREE, f1, terms, S, A)
+            rates(trial, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
             for r in range(size):
                 k4[r] = f1[r] + (k1[r] - k2[r] - 8.0 / 3.0 * k3[r]) / h_step
             _lu_solve(W, pivots, k4)
@@ -502,26 +684,81 @@ def _integrate_into(
             for r in range(size):
                 y_new[r] = trial[r] + k4[r]
             error = _error_norm(k4, y, y_new, rtol, atol)
-            if np.isfinite(error) and error <= 1.0:
-                accepted += 1
-                t_prev = t
+            if not (np.isfinite(error) and error <= 1.0):
+                rejected += 1
+                factor = 0.2 if not np.isfinite(error) else max(0.1, 0.9 * error ** (-1.0 / 3.0))
+                h_step *= factor
+                h = h_step
+                if h_step < 1e-13 * max(1.0, abs(t)):
+                    status, t_status = STATUS_STEP_SIZE, t
+                    break
+                continue
+            accepted += 1
+            f_end_mode = rates(y_new, active, coupling, lengths, arm, ipar, fpar, mode, f_end,
+                               terms, S, A)
+            evaluations += 1
+            if mode >= _SLIDING:
+                _onto_surface(y_new, f_end_mode - _SLIDING, terms[1], ipar, fpar)
+            _validity(mode, y_new, f_end, terms, ipar, fpar, g_end)
+            t_prev = t
+            trial[:] = y  # the step's start, for the interpolant
+            f_start[:] = f0
+            h_taken = h_step
+            step_mode = mode
+            factor = 5.0 if error == 0.0 else min(5.0, 0.9 * error ** (-1.0 / 3.0))
+            switched = g_end[0] < 0.0 or g_end[1] < 0.0
+            if not switched or still_switches >= _MAX_STILL_SWITCHES:
                 t = land if h_step == span else t + h_step
-                h_taken = t - t_prev
-                trial[:] = y  # the step's start, for the interpolant
                 y[:] = y_new
-                rates(y, active, coupling, lengths, arm, ipar, fpar, _FREE, f_end, terms, S, A)
-                evaluations += 1
-                factor = 5.0 if error == 0.0 else min(5.0, 0.9 * error ** (-1.0 / 3.0))
+                if still_switches >= _MAX_STILL_SWITCHES:
+                    mode = rates(y, active, coupling, lengths, arm, ipar, fpar, _FREE, f1,
+                                 terms, S, A)
+                    evaluations += 1
+                    f0_ready = False
+                else:
+                    f0[:] = f_end
+                    f0_ready = True
+                still_switches = 0
                 # A step cut short to land does not shrink the next one.
                 h = min(max_step, max(h, h_step) if h_step == span else h_step * factor)
                 break
-            rejected += 1
-            factor = 0.2 if not np.isfinite(error) else max(0.1, 0.9 * error ** (-1.0 / 3.0))
-            h_step *= factor
-            h = h_step
-            if h_step < 1e-13 * max(1.0, abs(t)):
-                status, t_status = STATUS_STEP_SIZE, t
-                break
+            # A switch inside the step: the earliest zero of a function that went negative.
+            s_switch, which = 2.0, -1
+            for k in range(2):
+                if not g_end[k] < 0.0:
+                    continue
+                lo, hi = 0.0, 1.0
+                for _ in range(45):
+                    mid = 0.5 * (lo + hi)
+                    _hermite(trial, f0, y_new, f_end, h_step, mid, y_sample)
+                    rates(y_sample, active, coupling, lengths, arm, ipar, fpar, mode, scratch,
+                          terms, S, A)
+                    _validity(mode, y_sample, scratch, terms, ipar, fpar, g_probe)
+                    if g_probe[k] < 0.0:
+                        hi = mid
+                    else:
+                        lo = mid
+                evaluations += 45
+                if hi < s_switch:
+                    s_switch, which = hi, k
+            _hermite(trial, f0, y_new, f_end, h_step, s_switch, y_sample)
+            t_switch = t + s_switch * h_step
+            if t_switch - t <= 1e-13 * max(1.0, abs(t)):
+                still_switches += 1
+            else:
+                still_switches = 0
+            t = t_switch
+            y[:] = y_sample
+            mode = _next_mode(mode, which, y, active, coupling, lengths, arm, ipar, fpar,
+                              scratch, terms, S, A)
+            evaluations += 1
+            if mode >= _SLIDING:
+                rates(y, active, coupling, lengths, arm, ipar, fpar, mode, scratch, terms, S, A)
+                evaluations += 1
+                _onto_surface(y, mode - _SLIDING, terms[1], ipar, fpar)
+            f0_ready = False
+            h = min(max_step, h_step * min(1.0, factor))
+            break
     return reached, status, t_status, evaluations, accepted, rejected, h
 
 
