@@ -57,6 +57,8 @@ _SAT_NONE, _SAT_LOW, _SAT_HIGH = 0, 1, 2
 _FROZEN = 3  # added to the saturation side
 _SLIDING = 6  # added to the saturation side: the PID sliding along that limit (Filippov)
 _FREE = -1  # no forced mode: decide from the state
+#: ``rates``' mode for the PID sliding along its lower / upper limit.
+MODE_SLIDING_LOW, MODE_SLIDING_HIGH = _SLIDING + _SAT_LOW, _SLIDING + _SAT_HIGH
 
 
 @_compiled

@@ -103,6 +103,49 @@ def test_kernel_rates_and_terms_match_the_python_laws(loop, active) -> None:
         assert terms[5] == pytest.approx(out.estimate, rel=1e-8, abs=1e-9)
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(1, 8), st.sampled_from(["upper", "lower"]), st.booleans(),
+       st.integers(0, 2**32 - 1))
+def test_the_sliding_pid_integral_keeps_v_on_its_limit(n, limit, active, seed) -> None:
+    """Sliding, zdot is d/dt of the z that puts v = Kp e - Kv thetadot + Ki z on the limit.
+
+    Checked against a central difference of that z along the kernel's own field, whose plant
+    rows must be the saturated loop's (u held at the limit).
+    """
+    chain = Chain.paper(n, length=0.1, mass=1.5, stiffness=5.0, damping=0.01)
+    disturbance = Disturbance("gravity", 9.81, onset_s=0.0)
+    pid = PIDController(Kp=0.83, Kv=0.025, Ki=19.34, limits=OutputLimits(-0.2, 0.6))
+    reference = Reference(theta_d=1.05)
+    problem = kernel_parameters(chain, disturbance, pid, reference)
+    assert problem is not None
+    rng = np.random.default_rng(seed)
+    y = np.concatenate([rng.uniform(-0.5, 0.5, n), rng.uniform(-1e-4, 1e-4, n), [0.1]])
+    bound = 0.6 if limit == "upper" else -0.2
+    mode = kernel.MODE_SLIDING_HIGH if limit == "upper" else kernel.MODE_SLIDING_LOW
+    scratch = (np.zeros((kernel.SCRATCH_ROWS, n)), np.zeros((n, n)))
+    args = (problem.coupling, problem.lengths, problem.arm, problem.ipar, problem.fpar)
+
+    def field(state, forced):
+        out, terms = np.empty(state.size), np.empty(kernel.TERMS_SIZE)
+        kernel.rates(state, active, *args, forced, out, terms, *scratch)
+        return out, terms
+
+    def z_on_surface(state):
+        q, p = state[:n], state[n : 2 * n]
+        theta_dot = np.linalg.solve(mass_matrix(chain, q), p).sum()
+        return (bound - pid.Kp * (reference.theta_d - q.sum()) + pid.Kv * theta_dot) / pid.Ki
+
+    sliding, terms = field(y, mode)
+    assert terms[0] == bound
+    past = y.copy()
+    past[2 * n] = 1e6 if limit == "upper" else -1e6  # v far past the limit: u held there
+    saturated, _ = field(past, -1)
+    np.testing.assert_allclose(sliding[: 2 * n], saturated[: 2 * n], rtol=1e-12, atol=1e-15)
+    step = 1e-8  # the chain's fast modes curve the flow: a wider step is off by 1e-6
+    rate = (z_on_surface(y + step * sliding) - z_on_surface(y - step * sliding)) / (2 * step)
+    assert sliding[2 * n] == pytest.approx(rate, rel=1e-6, abs=1e-9)
+
+
 def test_a_law_the_kernel_does_not_know_is_left_to_the_python_path() -> None:
     class Custom(PIDController):
         pass
