@@ -9,10 +9,14 @@ side here against the Python laws, so the two cannot drift apart unnoticed.
 
 The integrator is Rodas3 (Sandu et al. 1997, in Hairer & Wanner's form): four stages, order 3
 with an embedded order-2 estimate, L-stable and stiffly accurate, so the -7e4 1/s mode of the
-Section 4.1 loop costs nothing once it has decayed. Its Jacobian is taken by finite differences
-with the input limits and the anti-windup switch frozen at the step's start (the active set),
-so a step beginning saturated still sees the feedback mode it may enter; a step that crosses a
-switch is accepted only if the error estimate says it is as accurate as any other.
+Section 4.1 loop costs nothing once it has decayed. Each step runs in one mode (which side of
+the input limits, whether the PID's integral is frozen, or sliding), so its stages and its
+finite-difference Jacobian see one smooth field. A switching function that changes sign over a
+step is located on the step's interpolant (bisection), the step ends there, and the next mode
+is decided at the switch. Where the PID's integral freezes past a limit, the field jumps at
+``v = limit``; when the fields of both sides point into that surface the loop slides along it
+(Filippov): ``u`` stays at the limit and the integral moves at the equivalent rate that keeps
+``v`` there, until that rate leaves the interval between the two sides' rates (0 and ``e``).
 
 Compiled functions are cached next to this file (``__pycache__``): a fresh clone compiles once
 (a few seconds), later processes load the cache.
@@ -579,12 +583,11 @@ def _integrate_into(
     reached = -1
     next_sample = 0
     t_prev, h_taken = t, 1.0
-    mode = rates(y, has_disturbance and t >= onset, coupling, lengths, arm, ipar, fpar, _FREE,
-                 f0, terms, S, A)
+    f0_active = has_disturbance and t >= onset
+    mode = rates(y, f0_active, coupling, lengths, arm, ipar, fpar, _FREE, f0, terms, S, A)
     evaluations += 1
     step_mode = mode  # the mode of the last accepted step (its interpolant's samples)
-    f0_ready = False  # f0 already holds rates(y) in this mode and disturbance state
-    f0_active = False
+    f0_ready = True  # f0 holds rates(y) in this mode, the disturbance on if f0_active
     still_switches = 0
     while status == STATUS_OK:
         # Samples at or before t: the first one, then those inside the last accepted step.

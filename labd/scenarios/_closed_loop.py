@@ -183,9 +183,10 @@ def simulate(
                 problem, controller, y, grid, rtol, atol, theta_limit_rad)
             if prefix.diverged_reason != _STALLED:
                 return prefix
-            # Stalled: a law sliding along an input limit can make the kink chatter through
-            # millions of steps. Radau on the Python law finishes from the last sample, within
-            # a budget of its own (a loop too stiff for both, like Kp = 1e12, diverges).
+            # Stalled (none of the property tests' cases does; the PID sliding along a limit
+            # is a mode of the kernel's own). Radau on the Python law finishes from the last
+            # sample, within a budget of its own (a loop too stiff for both, like Kp = 1e12,
+            # diverges).
             grid, y, solver = grid[prefix.t.size - 1 :], y_last, "radau"
     size = x0.size
     evaluations = 0

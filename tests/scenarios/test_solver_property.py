@@ -84,10 +84,17 @@ def test_the_default_solver_agrees_with_a_tight_radau_reference(case) -> None:
     fast = simulate(chain, disturbance, controller, reference, DURATION_S)
     tight = simulate(chain, disturbance, controller, reference, DURATION_S,
                      solver="radau", rtol=1e-9, atol=1e-12)
-    if tight.status == "ok":
+    reference_theta = tight.theta if tight.status == "ok" else None
+    if reference_theta is None and isinstance(controller, PIDController):
+        # Radau stalls on a PID sliding along its limit: the smoothed switches' limit instead.
+        width = 1e-6 * chain.stiffness / 5.0
+        reference_theta = smoothed_switch_pid(chain, disturbance, controller, reference,
+                                              fast.t, width)
+    if reference_theta is not None:
         assert fast.status == "ok", fast.diverged_reason
-        assert np.array_equal(fast.t, tight.t)
-        rms = float(np.sqrt(np.mean((fast.theta - tight.theta) ** 2)))
+        assert fast.t.size == reference_theta.size
+        assert tight.status != "ok" or np.array_equal(fast.t, tight.t)
+        rms = float(np.sqrt(np.mean((fast.theta - reference_theta) ** 2)))
         if os.environ.get("LABD_SOLVER_REPORT"):
             with open(os.environ["LABD_SOLVER_REPORT"], "a") as report:
                 report.write(f"{controller.kind} n={chain.n} {disturbance.kind} "
