@@ -538,6 +538,54 @@ def _onto_surface(y: Vector, side: int, theta_dot: float, ipar: npt.NDArray[np.i
                 + fpar[F_PID_KV] * theta_dot) / fpar[F_PID_KI]
 
 
+@_compiled
+def _rodas3_step(
+    y: Vector, f0: Vector, J: Matrix, h: float, active: bool, mode: int, coupling: Matrix,
+    lengths: Vector, arm: Vector, ipar: npt.NDArray[np.int64], fpar: Vector, rtol: float,
+    atol: Vector, W: Matrix, pivots: npt.NDArray[np.int64], k1: Vector, k2: Vector, k3: Vector,
+    k4: Vector, stage: Vector, f1: Vector, terms: Vector, S: Matrix, A: Matrix, y_out: Vector,
+) -> float:
+    """One Rodas3 step of ``h`` from ``y`` (rates ``f0``, Jacobian ``J``) into ``y_out``.
+
+    Returns the error estimate's norm (NaN if the iteration matrix is singular).
+    """
+    size = y.size
+    gamma = 0.5
+    inverse_gh = 1.0 / (gamma * h)
+    for r in range(size):
+        for c in range(size):
+            W[r, c] = -J[r, c]
+        W[r, r] += inverse_gh
+    if not _lu_factor(W, pivots):
+        return np.nan
+    k1[:] = f0
+    _lu_solve(W, pivots, k1)
+    for r in range(size):
+        k2[r] = f0[r] + 4.0 / h * k1[r]
+    _lu_solve(W, pivots, k2)
+    for r in range(size):
+        stage[r] = y[r] + 2.0 * k1[r]
+    rates(stage, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
+    for r in range(size):
+        k3[r] = f1[r] + (k1[r] - k2[r]) / h
+    _lu_solve(W, pivots, k3)
+    for r in range(size):
+        stage[r] = y[r] + 2.0 * k1[r] + k3[r]
+    rates(stage, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
+    for r in range(size):
+        k4[r] = f1[r] + (k1[r] - k2[r] - 8.0 / 3.0 * k3[r]) / h
+    _lu_solve(W, pivots, k4)
+    for r in range(size):
+        y_out[r] = stage[r] + k4[r]
+    return _error_norm(k4, y, y_out, rtol, atol)
+
+
+#: Bisections of the interpolant that guess where a switch is, and real steps that bracket it.
+_GUESS_BISECTIONS, _BRACKET_STEPS = 25, 12
+
+#: The first step after a switch [s].
+_RESTART_STEP_S = 1e-5
+
 #: Consecutive switches without the time advancing after which a step is taken in the mode the
 #: state itself says (a grazing contact can make the switching logic go back and forth).
 _MAX_STILL_SWITCHES = 8
@@ -569,7 +617,7 @@ def _integrate_into(
     f0, f1, f_end, f_start = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     k1, k2, k3, k4 = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     trial, y_new, y_sample = np.empty(size), np.empty(size), np.empty(size)
-    scratch = np.empty(size)
+    scratch, stage, y_low, f_low = np.empty(size), np.empty(size), np.empty(size), np.empty(size)
     J, W = np.empty((size, size)), np.empty((size, size))
     pivots = np.zeros(size, dtype=np.int64)
     g_end, g_probe = np.empty(2), np.empty(2)
@@ -577,7 +625,6 @@ def _integrate_into(
     evaluations, accepted, rejected = 0, 0, 0
     status, t_status = STATUS_OK, grid[0]
     theta_out_since = np.nan
-    gamma = 0.5
     h = min(h0, max_step)
     t = grid[0]
     reached = -1
@@ -660,35 +707,10 @@ def _integrate_into(
             if accepted + rejected >= max_steps:
                 status, t_status = STATUS_STEPS, t
                 break
-            inverse_gh = 1.0 / (gamma * h_step)
-            for r in range(size):
-                for c in range(size):
-                    W[r, c] = -J[r, c]
-                W[r, r] += inverse_gh
-            if not _lu_factor(W, pivots):
-                status, t_status = STATUS_NOT_FINITE, t
-                break
-            k1[:] = f0
-            _lu_solve(W, pivots, k1)
-            for r in range(size):
-                k2[r] = f0[r] + 4.0 / h_step * k1[r]
-            _lu_solve(W, pivots, k2)
-            for r in range(size):
-                trial[r] = y[r] + 2.0 * k1[r]
-            rates(trial, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
-            for r in range(size):
-                k3[r] = f1[r] + (k1[r] - k2[r]) / h_step
-            _lu_solve(W, pivots, k3)
-            for r in range(size):
-                trial[r] = y[r] + 2.0 * k1[r] + k3[r]
-            rates(trial, active, coupling, lengths, arm, ipar, fpar, mode, f1, terms, S, A)
-            for r in range(size):
-                k4[r] = f1[r] + (k1[r] - k2[r] - 8.0 / 3.0 * k3[r]) / h_step
-            _lu_solve(W, pivots, k4)
+            error = _rodas3_step(y, f0, J, h_step, active, mode, coupling, lengths, arm, ipar,
+                                 fpar, rtol, atol, W, pivots, k1, k2, k3, k4, stage, f1, terms,
+                                 S, A, y_new)
             evaluations += 2
-            for r in range(size):
-                y_new[r] = trial[r] + k4[r]
-            error = _error_norm(k4, y, y_new, rtol, atol)
             if not (np.isfinite(error) and error <= 1.0):
                 rejected += 1
                 factor = 0.2 if not np.isfinite(error) else max(0.1, 0.9 * error ** (-1.0 / 3.0))
@@ -727,13 +749,15 @@ def _integrate_into(
                 # A step cut short to land does not shrink the next one.
                 h = min(max_step, max(h, h_step) if h_step == span else h_step * factor)
                 break
-            # A switch inside the step: the earliest zero of a function that went negative.
+            # A switch inside the step: the earliest zero of a function that went negative,
+            # first guessed on the interpolant, then bracketed by real steps from y (the
+            # interpolant is poor inside a step across which a fast mode decayed).
             s_switch, which = 2.0, -1
             for k in range(2):
                 if not g_end[k] < 0.0:
                     continue
                 lo, hi = 0.0, 1.0
-                for _ in range(45):
+                for _ in range(_GUESS_BISECTIONS):
                     mid = 0.5 * (lo + hi)
                     _hermite(trial, f0, y_new, f_end, h_step, mid, y_sample)
                     rates(y_sample, active, coupling, lengths, arm, ipar, fpar, mode, scratch,
@@ -743,11 +767,53 @@ def _integrate_into(
                         hi = mid
                     else:
                         lo = mid
-                evaluations += 45
+                evaluations += _GUESS_BISECTIONS
                 if hi < s_switch:
                     s_switch, which = hi, k
-            _hermite(trial, f0, y_new, f_end, h_step, s_switch, y_sample)
-            t_switch = t + s_switch * h_step
+            rates(y, active, coupling, lengths, arm, ipar, fpar, mode, scratch, terms, S, A)
+            _validity(mode, y, scratch, terms, ipar, fpar, g_probe)
+            evaluations += 1
+            h_low, g_low = 0.0, max(g_probe[which], 0.0)
+            h_high, g_high = h_step, g_end[which]
+            y_low[:] = y
+            f_low[:] = f0
+            h_try = s_switch * h_step
+            kept_side = 0
+            for _ in range(_BRACKET_STEPS):
+                width = h_high - h_low
+                if width <= 1e-9 * h_step + 1e-15 * max(1.0, abs(t)):
+                    break
+                if not (h_low + 1e-3 * width < h_try < h_high - 1e-3 * width):
+                    h_try = h_low + 0.5 * width
+                _rodas3_step(y, f0, J, h_try, active, mode, coupling, lengths, arm, ipar, fpar,
+                             rtol, atol, W, pivots, k1, k2, k3, k4, stage, f1, terms, S, A,
+                             y_sample)
+                rates(y_sample, active, coupling, lengths, arm, ipar, fpar, mode, scratch,
+                      terms, S, A)
+                if mode >= _SLIDING:
+                    _onto_surface(y_sample, mode - _SLIDING, terms[1], ipar, fpar)
+                _validity(mode, y_sample, scratch, terms, ipar, fpar, g_probe)
+                evaluations += 3
+                g_try = g_probe[which]
+                if g_try < 0.0:
+                    h_high, g_high = h_try, g_try
+                    if kept_side == -1:
+                        g_low *= 0.5  # Illinois: the same end twice, halve the other's weight
+                    kept_side = -1
+                else:
+                    h_low, g_low = h_try, g_try
+                    y_low[:] = y_sample
+                    f_low[:] = scratch
+                    if kept_side == 1:
+                        g_high *= 0.5
+                    kept_side = 1
+                h_try = h_high - g_high * (h_high - h_low) / (g_high - g_low)
+            # The step ends at the switch: its interpolant is the sub-step's.
+            y_new[:] = y_low
+            f_end[:] = f_low
+            h_taken = h_low if h_low > 0.0 else h_step
+            y_sample[:] = y_low
+            t_switch = t + h_low
             if t_switch - t <= 1e-13 * max(1.0, abs(t)):
                 still_switches += 1
             else:
@@ -762,7 +828,10 @@ def _integrate_into(
                 evaluations += 1
                 _onto_surface(y, mode - _SLIDING, terms[1], ipar, fpar)
             f0_ready = False
-            h = min(max_step, h_step * min(1.0, factor))
+            # Restart small: a mode the switch excites (the chain's own, lightly damped, once u
+            # stops feeding back) must be seen by the error estimate, which a step far longer
+            # than its period damps away unnoticed (both embedded solutions are L-stable).
+            h = min(max_step, h_step * min(1.0, factor), _RESTART_STEP_S)
             break
     return reached, status, t_status, evaluations, accepted, rejected, h
 

@@ -144,9 +144,11 @@ def smoothed_switch_pid(chain, disturbance, pid, reference, grid, width):
     for start, end, on in pieces:
         inside = (grid >= start) & (grid <= end)
         if end > start:
-            solution = solve_ivp(lambda t, yy, on=on: rates(t, yy, on), (start, end), y,
-                                 method="Radau", rtol=1e-10, atol=atol, t_eval=grid[inside])
-            if not solution.success:
+            with np.errstate(all="ignore"):  # a trial step far off is Radau's to reject
+                solution = solve_ivp(lambda t, yy, on=on: rates(t, yy, on), (start, end), y,
+                                     method="Radau", rtol=1e-10, atol=atol,
+                                     t_eval=grid[inside])
+            if not (solution.success and np.all(np.isfinite(solution.y))):
                 return None
             theta[inside] = solution.y[:n].sum(axis=0)
             y = solution.y[:, -1]
@@ -227,6 +229,8 @@ def test_the_default_solver_agrees_with_the_smoothed_switch_limit_on_sliding_pid
     rms = float(np.sqrt(np.mean((fast.theta - smoothed) ** 2)))
     if os.environ.get("LABD_SOLVER_REPORT"):
         with open(os.environ["LABD_SOLVER_REPORT"], "a") as report:
-            report.write(f"sliding={slid(fast, pid.limits)} n={chain.n} {disturbance.kind} "
-                         f"limits={pid.limits} rms={rms:.3g} evals={fast.rhs_evaluations}\n")
+            report.write(f"sliding={slid(fast, pid.limits)} n={chain.n} {disturbance!r} "
+                         f"k={chain.stiffness} {pid.gains()} limits={pid.limits} "
+                         f"theta_d={reference.theta_d} rms={rms:.3g} "
+                         f"evals={fast.rhs_evaluations}\n")
     assert rms <= 1e-4
