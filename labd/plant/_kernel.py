@@ -12,8 +12,8 @@ with an embedded order-2 estimate, L-stable and stiffly accurate, so the -7e4 1/
 Section 4.1 loop costs nothing once it has decayed. Each step runs in one mode (which side of
 the input limits, whether the PID's integral is frozen, or sliding), so its stages and its
 finite-difference Jacobian see one smooth field. A switching function that changes sign over a
-step is located on the step's interpolant (bisection), the step ends there, and the next mode
-is decided at the switch. Where the PID's integral freezes past a limit, the field jumps at
+step is located (guessed on the step's interpolant, bracketed by real steps), the step ends
+there, the next mode is decided at the switch, and the next step restarts small. Where the PID's integral freezes past a limit, the field jumps at
 ``v = limit``; when the fields of both sides point into that surface the loop slides along it
 (Filippov): ``u`` stays at the limit and the integral moves at the equivalent rate that keeps
 ``v`` there, until that rate leaves the interval between the two sides' rates (0 and ``e``).
@@ -602,8 +602,9 @@ def _integrate_into(
 
     Every step runs in one mode (limit side, anti-windup state, or sliding), so each stage and
     the Jacobian see the same smooth field. After a step, a switching function of the mode
-    that changed sign is located on the step's interpolant (bisection), the step is cut
-    there, and the next mode is decided at the switch (``_next_mode``).
+    that changed sign is located (a guess on the step's interpolant, then Illinois on real
+    steps from the step's start), the step is cut there, and the next mode is decided at the
+    switch (``_next_mode``).
     """
     n = ipar[I_N]
     size = y0.size
