@@ -15,8 +15,9 @@ finite-difference Jacobian see one smooth field. A switching function that chang
 step is located (guessed on the step's interpolant, bracketed by real steps), the step ends
 there, the next mode is decided at the switch, and the next step restarts small. Where the
 PID's integral freezes past a limit, the field jumps at ``v = limit``; when the fields of both
-sides point into that surface the loop slides along it (Filippov): ``u`` stays at the limit and the integral moves at the equivalent rate that keeps
-``v`` there, until that rate leaves the interval between the two sides' rates (0 and ``e``).
+sides point into that surface the loop slides along it (Filippov): ``u`` stays at the limit
+and the integral moves at the equivalent rate that keeps ``v`` there, until that rate leaves
+the interval between the two sides' rates (0 and ``e``).
 
 Compiled functions are cached next to this file (``__pycache__``): a fresh clone compiles once
 (a few seconds), later processes load the cache.
