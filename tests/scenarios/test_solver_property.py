@@ -29,6 +29,15 @@ PLANTS = {"ideal": (0.1, 1.5, 5.0, 0.01), "prototype": (0.03, 0.0015, 0.004, 3e-
 DURATION_S = 0.4
 
 
+def pid_case(plant, n, disturbance, gains, limits, theta_d):
+    """A PID scenario of the strategies' kind, written out (``gains`` = Kp, Kv, Ki)."""
+    length, mass, stiffness, damping = PLANTS[plant]
+    chain = Chain.paper(n, length=length, mass=mass, stiffness=stiffness, damping=damping)
+    Kp, Kv, Ki = gains
+    pid = PIDController(Kp=Kp, Kv=Kv, Ki=Ki, limits=OutputLimits(*limits))
+    return chain, disturbance, pid, Reference(theta_d=theta_d)
+
+
 @st.composite
 def scenarios(draw):
     plant = draw(st.sampled_from(sorted(PLANTS)))
@@ -79,6 +88,9 @@ EXAMPLES = int(os.environ.get("LABD_SOLVER_EXAMPLES", "0"))
 @settings(max_examples=EXAMPLES or 12, derandomize=not EXAMPLES, deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())
+@example(pid_case("prototype", 7, Disturbance("tip_force", -0.0012207000671538653, onset_s=0.0),
+                  (6.388951674285407e-05, 0.00012745014494332436, 0.004), (-0.00016, 0.00032),
+                  0.8242494910427214))  # drawn: 2.1e-4 rad off while a switch restarted long
 def test_the_default_solver_agrees_with_a_tight_radau_reference(case) -> None:
     chain, disturbance, controller, reference = case
     fast = simulate(chain, disturbance, controller, reference, DURATION_S)
@@ -217,7 +229,13 @@ SLIDING_EXAMPLES = int(os.environ.get("LABD_SLIDING_EXAMPLES", "0"))
 @settings(max_examples=SLIDING_EXAMPLES or 3, derandomize=not SLIDING_EXAMPLES, deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(sliding_scenarios())
-@example(readme_sliding_case())
+@example(pid_case("ideal", 2, Disturbance("gravity", 71.41472561752788, onset_s=0.05,
+                                          mounting="down"),
+                  (0.6838072945545899, 0.044529115142814636, 16.79008850295809), (-0.2, 0.4),
+                  -0.7073828798310331))  # drawn; slides
+@example(pid_case("ideal", 4, Disturbance("tip_moment", -0.7610130281977927, onset_s=0.123),
+                  (0.6737607927784504, 0.01, 17.80081941304563), (0.0, 0.6),
+                  1.4161174685590794))  # drawn; slides
 def test_the_default_solver_agrees_with_the_smoothed_switch_limit_on_sliding_pids(case) -> None:
     chain, disturbance, pid, reference = case
     fast = simulate(chain, disturbance, pid, reference, DURATION_S)
