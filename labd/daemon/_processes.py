@@ -195,7 +195,9 @@ def run_api_process() -> int:
         task = asyncio.create_task(serve_until_exit())
         while not server.started and not task.done():
             await asyncio.sleep(0.05)
-        if server.started:
+        # Not once a shutdown has begun (labd serve ending it at start-up: its control process
+        # refused): uvicorn closes the socket then, and listen() would raise EBADF.
+        if server.started and not server.should_exit:
             # A long queue in the kernel (asyncio re-listened with the per-turn 64): in a
             # flood, a new connection waits its turn instead of losing its SYN for a second.
             listener.listen(1024)
