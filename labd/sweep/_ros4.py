@@ -12,7 +12,10 @@ start, written out. Results go into arrays the caller made: numba boxes a return
 calling Python, where a pending Ctrl-C would turn into a SystemError (see the plant kernel).
 
 Compiled functions are cached next to this file (``__pycache__``): a fresh clone compiles
-once (``scripts/setup`` does it, through ``warm``), later processes load the cache.
+once (``scripts/setup`` does it, through ``warm``), later processes load the cache. That is
+also why the small LU routine is this module's own and not imported from the kernel: numba
+keys a cache on the caller's file alone, so an edit of a compiled callee in another file would
+leave this module's cached machine code calling the old version.
 """
 
 from __future__ import annotations
