@@ -6,7 +6,8 @@ Run by hand:
                                                              # one slow, gains every second,
                                                              # recorded (issue 6)
 Reports the loop's own period error, compute time and sensor-to-actuator latency (p50/p99/max
-from GET /api/status), overruns, the messages each client received, the daemon's resident
+from GET /api/status), overruns, the ticks rehearsed before their deadline and the garbage
+collections run between ticks, the messages each client received, the daemon's resident
 memory over time, whether the run record has a row for every tick and every change as an
 event, and the e-stop round trip (POST /api/estop until its reply; the daemon vents before it
 replies), measured from this process over loopback after the load phase.
@@ -136,6 +137,9 @@ async def main() -> None:
           f"{elapsed:.0f} s RUNNING (state at the end {status['state']}), "
           f"{changes} setpoint/gain changes")
     print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}")
+    if "rehearsed" in timing:  # since issue 12 (Daemon.rehearse, SlackCollector)
+        print(f"rehearsed {timing['rehearsed']} ticks, {timing['not_rehearsed']} not (too little "
+              f"time left); collections between ticks (gen 0, 1, 2) {timing['gc_between_ticks']}")
     for key in ("period_error_ms", "compute_ms", "latency_ms"):
         v = timing[key]
         print(f"{key:16s} p50 {v['p50']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")

@@ -9,7 +9,9 @@ and max of ``advance`` alone, twice:
 - paced: one tick per loop period, waiting as the daemon's loop does (asyncio-like sleep to
   2 ms before the deadline, then spinning), at SCHED_FIFO priority when allowed (as the
   control process takes it). Other processes run in between and evict the caches, so on a
-  shared machine this is what a tick really costs the loop.
+  shared machine this is what a tick costs the loop without a rehearsal;
+- paced and rehearsed: ``SimRig.rehearse`` (the same compiled step on a scratch copy of the
+  state) 2 ms before each deadline, as the daemon's loop does since issue 12.
 
 And, for comparison, the previous ROS2 stepping (five 5 ms sub-steps of the zero-order-hold
 regulator model, ten ROS2 steps per tick), back to back.
@@ -39,13 +41,16 @@ def percentiles(samples: list[float]) -> str:
             f"max {a.max():.3f} ms")
 
 
-def run(rig: SimRig, ticks: int, period: float, paced: bool) -> list[float]:
+def run(rig: SimRig, ticks: int, period: float, paced: bool,
+        rehearsed: bool = False) -> list[float]:
     costs = []
     for k in range(ticks):
         rig.actuate(np.array([0.0, 1.0 + 0.8 * math.sin(k / 40), 1.0]))
         if paced:
             time.sleep(period - SPIN_S)
             deadline = time.perf_counter() + SPIN_S
+            if rehearsed:  # as the daemon's loop does since issue 12 (Daemon.rehearse)
+                rig.rehearse((k + 1) * period)
             while time.perf_counter() < deadline:
                 pass
         started = time.perf_counter()
@@ -79,10 +84,14 @@ def main() -> None:
         fifo, priority = False, "normal priority (SCHED_FIFO refused)"
     rig = SimRig(chain, moment_per_bar_n_m=c, regulator_lag_s=lag, noise_deg_rms=noise, seed=1)
     costs = run(rig, args.paced_ticks, period, paced=True)
+    rig = SimRig(chain, moment_per_bar_n_m=c, regulator_lag_s=lag, noise_deg_rms=noise, seed=1)
+    rehearsed = run(rig, args.paced_ticks, period, paced=True, rehearsed=True)
     if fifo:  # the comparison below need not starve the machine
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     print(f"SimRig.advance paced at {1 / period:g} Hz, {priority}, {args.paced_ticks} ticks: "
           f"{percentiles(costs)}")
+    print(f"the same, rehearsed 2 ms before each deadline (SimRig.rehearse): "
+          f"{percentiles(rehearsed)}")
     old = Plant(chain, max_step_s=2.5e-3)
     pressures, costs = np.zeros(3), []
     for k in range(min(args.ticks, 500)):

@@ -49,6 +49,7 @@ from labd.daemon._processes import bind_listener
 from labd.daemon._recorder import RecordingError, RunRecorder
 from labd.daemon._settings import Settings
 from labd.daemon._snapshot import Snapshot, finite_json
+from labd.daemon._timing import SlackCollector
 from labd.model import Disturbance
 from labd.profiles import Profile
 from labd.rig import SimRig, build_rig
@@ -125,6 +126,7 @@ class ControlService:
         self._last_edge: tuple[Any, ...] | None = None
         self._status_every = max(1, round(STATUS_PERIOD_S * profile.loop.rate_hz))
         self._ticks_to_status = self._status_every
+        self.garbage = SlackCollector()
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -198,6 +200,9 @@ class ControlService:
     def start_loop(self) -> None:
         """Start ticking (after any real-time measures, so the loop's thread has them)."""
         assert self.daemon is not None
+        # The cyclic collector runs right after a tick, never inside one or just before one.
+        self.garbage.take()
+        self.daemon.slack_work.append(self.garbage.collect)
         self._tasks.append(asyncio.create_task(self.daemon.run(), name="labd-loop"))
 
     async def close(self) -> None:
@@ -215,6 +220,7 @@ class ControlService:
         for task in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+        self.garbage.release()
         if self.recorder is not None:
             await asyncio.to_thread(self.recorder.close)
         if self.daemon is not None:
@@ -488,7 +494,11 @@ class ControlService:
             "command": {"u": u, "pressures_bar": list(actuation.pressures_bar),
                         "voltages_v": list(actuation.voltages_v)},
             "estimate": s.estimate if s else None,
-            "timing": {**self._timing, "overruns": daemon.overruns, "ticks": daemon.ticks},
+            "timing": {**self._timing, "overruns": daemon.overruns, "ticks": daemon.ticks,
+                       # Ticks rehearsed just before their deadline (Daemon.rehearse), ticks
+                       # with too little time left for it, collections run between ticks.
+                       "rehearsed": daemon.rehearsals, "not_rehearsed": daemon.rehearsals_skipped,
+                       "gc_between_ticks": list(self.garbage.collections)},
             "faults": [{"t": f.t, "reason": f.reason} for f in daemon.faults[-20:]],
             "fault": daemon.fault,
             "disturbance": disturbance,

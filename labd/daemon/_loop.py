@@ -16,11 +16,11 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from labd.control import Controller
+from labd.control import Controller, ControlOutput
 from labd.core import Measurement, MeasurementError, Reference
 from labd.daemon._controllers import (
     LoopModel,
@@ -35,6 +35,7 @@ from labd.model import (
     Chain,
     ChamberLimits,
     Disturbance,
+    PressureCommand,
     attainable_equilibrium,
     bending_moment,
     planar_moment,
@@ -48,11 +49,28 @@ log = logging.getLogger("labd.daemon")
 # The loop busy-waits only this last stretch before a deadline; before it, it turns the event
 # loop, so a request (an e-stop) waits at most this long plus one tick.
 FINAL_SPIN_S = 0.0002
+# It sleeps until this long before a deadline (asyncio wakes up to a millisecond late), then
+# rehearses the tick if at least REHEARSAL_MIN_S is left (a cold rehearsal takes 0.3-0.6 ms).
+WAKE_BEFORE_S = 0.0025
+REHEARSAL_MIN_S = 0.0009
+# The second, warm rehearsal (about 0.1 ms) starts this long before the deadline.
+REHEARSE_AGAIN_S = 0.0005
 
 #: The experiment's gains (Section 4.2: kv = 1, kp = 0.01, km = 20, alpha = 10, n = 3) in SI:
 #: the paper's moments are in N mm, so kv and kp scale by 1e-3; km, alpha, n are pure numbers.
 DEFAULT_CONTROLLER: tuple[str, dict[str, float]] = (
     "compact", {"kv": 1e-3, "kp": 1e-5, "km": 20.0, "alpha": 10.0, "n": 3.0, "gamma": 0.0})
+
+
+class _Plan(NamedTuple):
+    """One tick's command before it goes to the rig (``Daemon._plan``)."""
+
+    measurement: Measurement
+    reference: Reference
+    out: ControlOutput
+    command: PressureCommand
+    pressures: np.ndarray[Any, np.dtype[np.float64]]
+    slewed: bool
 
 
 class TransitionRefused(RuntimeError):
@@ -174,6 +192,12 @@ class Daemon:
         self._theta_dot = 0.0
         self._missing_ticks = 0
         self._last_tick_s: float | None = None
+        #: Called by ``run`` after each tick, in the slack before the next deadline (the
+        #: control process collects garbage there); exceptions are logged.
+        self.slack_work: list[Callable[[], None]] = []
+        #: Ticks ``run`` rehearsed (``rehearse``) and ticks it had no time to.
+        self.rehearsals = 0
+        self.rehearsals_skipped = 0
         self._stop = asyncio.Event()
 
     @property
@@ -438,6 +462,28 @@ class Daemon:
         self._publish(snapshot)
         return snapshot
 
+    def rehearse(self, now: float) -> None:
+        """A dry run of the tick due at ``now``: its arithmetic, with nothing changed or kept.
+
+        Between ticks the other processes on the machine evict the CPU's caches, and a tick
+        then pays for every line of code and data it touches (on the shared 2-core machine
+        0.5 ms instead of 0.1). ``run`` calls this in the slack just before each deadline:
+        the sim rig's plant step on a scratch copy of its state, then the law, the pressure
+        map and the slew limit on the present measurement. Nothing it computes is used: the
+        tick does all of it again itself, and its compute time covers all of that.
+        """
+        try:
+            self.rig.rehearse(now)
+            if (self.state is State.RUNNING and self._last_tick_s is not None
+                    and not isinstance(self.controller, OpenLoopPressures)):
+                plan = self._plan(now, max(now - self._last_tick_s, 1e-6))
+                if not isinstance(plan, str):  # and the law's state rate, as advance needs
+                    u_applied = planar_moment(plan.pressures, self.c, self.setpoint.phi_rad)
+                    self.controller.state_rate(self.controller.state, plan.measurement,
+                                               plan.reference, u_applied)
+        except Exception:  # the tick itself meets any problem, and faults on it
+            log.debug("rehearsal failed", exc_info=True)
+
     def _check_envelope(self) -> None:
         low, high = self.envelope_rad
         if isinstance(self.controller, OpenLoopPressures):
@@ -469,33 +515,11 @@ class Daemon:
         if isinstance(self.controller, OpenLoopPressures):  # identification (issue 16)
             self._open_loop(dt)
             return
-        reference = Reference(theta_d=self.setpoint.theta_at(now))
-        measurement = self._measurement()
-        try:
-            out = self.controller.propose(measurement, reference)
-        except MeasurementError as exc:
-            self._enter_fault(f"controller: {exc}")
+        plan = self._plan(now, dt)
+        if isinstance(plan, str):
+            self._enter_fault(plan)
             return
-        if not math.isfinite(out.u):
-            self._enter_fault(f"controller: non-finite command u = {out.u}")
-            return
-        phi = self.setpoint.phi_rad
-        try:
-            command = pressures_for_moment(out.u, phi, self.c, self.limits)
-        except ValueError as exc:  # a finite u so large that the inverse of (1) overflows
-            self._enter_fault(f"pressure map: {exc} (u = {out.u:.3g} N m)")
-            return
-        pressures = command.pressures_bar
-        slewed = False
-        if self.max_slew_bar_per_s is not None:
-            previous = np.asarray(self._command.pressures_bar)
-            step = self.max_slew_bar_per_s * dt
-            limited = np.clip(pressures, previous - step, previous + step)
-            slewed = bool(np.any(np.abs(limited - pressures) > 1e-12))
-            pressures = limited
-        if not np.all(np.isfinite(pressures)):
-            self._enter_fault(f"pressure map: non-finite pressures {pressures}")
-            return
+        measurement, reference, out, command, pressures, slewed = plan
         try:
             self._command = self.rig.actuate(pressures)
         except ValueError as exc:
@@ -503,7 +527,8 @@ class Daemon:
             return
         # The moment the commanded pressures make along phi_d: what the law gets back, so no
         # integrator or estimate winds up on a request the chambers could not meet.
-        u_applied = planar_moment(np.asarray(self._command.pressures_bar), self.c, phi)
+        u_applied = planar_moment(np.asarray(self._command.pressures_bar), self.c,
+                                  self.setpoint.phi_rad)
         self.controller.advance(dt, measurement, reference, u_applied)
         self._u = out.u
         self._u_applied = u_applied
@@ -511,6 +536,40 @@ class Daemon:
         self._estimate = out.estimate
         self._note_saturation(now, out.u, sum(out.terms.values()) if out.terms else out.u,
                               u_applied, out.saturated, command.clamped, slewed)
+
+    def _plan(self, now: float, dt: float) -> _Plan | str:
+        """The tick's law, pressure map and slew limit: the command, or a fault's reason.
+
+        Changes nothing (``rehearse`` runs it too).
+        """
+        reference = Reference(theta_d=self.setpoint.theta_at(now))
+        measurement = self._measurement()
+        try:
+            out = self.controller.propose(measurement, reference)
+        except MeasurementError as exc:
+            return f"controller: {exc}"
+        if not math.isfinite(out.u):
+            return f"controller: non-finite command u = {out.u}"
+        try:
+            command = pressures_for_moment(out.u, self.setpoint.phi_rad, self.c, self.limits)
+        except ValueError as exc:  # a finite u so large that the inverse of (1) overflows
+            return f"pressure map: {exc} (u = {out.u:.3g} N m)"
+        pressures = command.pressures_bar
+        slewed = False
+        if self.max_slew_bar_per_s is not None:
+            # On floats: numpy's small calls cost most with the caches cold (the same
+            # arithmetic as np.clip in float64).
+            step = self.max_slew_bar_per_s * dt
+            limited = []
+            for wanted, before in zip(pressures.tolist(), self._command.pressures_bar,
+                                      strict=True):
+                value = min(max(wanted, float(before) - step), float(before) + step)
+                slewed = slewed or abs(value - wanted) > 1e-12
+                limited.append(value)
+            pressures = np.array(limited)
+        if not all(math.isfinite(x) for x in pressures.tolist()):
+            return f"pressure map: non-finite pressures {pressures}"
+        return _Plan(measurement, reference, out, command, pressures, slewed)
 
     def _note_saturation(self, now: float, u: float, unlimited: float, applied: float,
                          law_limited: bool, pressure_limited: bool, slewed: bool) -> None:
@@ -594,13 +653,24 @@ class Daemon:
         deadline = self.clock() + period
         while not self._stop.is_set():
             remaining = deadline - self.clock()
-            # asyncio wakes up to a millisecond late; sleep short of the deadline, then turn
-            # the event loop until just before it (an e-stop arriving now is served now, not
-            # after a spin and a tick), then spin.
-            if remaining > 0.002:
-                await asyncio.sleep(remaining - 0.002)
+            # asyncio wakes up to a millisecond late; sleep short of the deadline, rehearse
+            # the tick (warming the caches), then turn the event loop until just before the
+            # deadline (an e-stop arriving now is served now, not after a spin and a tick),
+            # then spin.
+            if remaining > WAKE_BEFORE_S:
+                await asyncio.sleep(remaining - WAKE_BEFORE_S)
             else:
                 await asyncio.sleep(0)
+            if deadline - self.clock() >= REHEARSAL_MIN_S:
+                self.rehearse(deadline)
+                self.rehearsals += 1
+                # Once more just before the deadline, now warm and quick: the event loop's
+                # turns meanwhile have pushed some of it out of the nearest caches.
+                while self.clock() < deadline - REHEARSE_AGAIN_S:
+                    await asyncio.sleep(0)
+                self.rehearse(deadline)
+            else:
+                self.rehearsals_skipped += 1
             while self.clock() < deadline - FINAL_SPIN_S:
                 await asyncio.sleep(0)
             while self.clock() < deadline:
@@ -619,6 +689,11 @@ class Daemon:
             except Exception as exc:  # a bug in a tick is a fault, never a dead loop
                 log.exception("tick failed")
                 self._enter_fault(f"internal error in the control tick: {exc!r}")
+            for work in self.slack_work:
+                try:
+                    work()
+                except Exception:
+                    log.exception("work between ticks failed")
             deadline += period
 
     def stop(self) -> None:

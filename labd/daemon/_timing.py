@@ -1,7 +1,11 @@
-"""Rolling timing statistics: p50, p99 and max over the last minute of ticks."""
+"""Rolling timing statistics, and the cyclic garbage collector moved into the loop's slack.
+
+The statistics: p50, p99 and max over the last minute of ticks.
+"""
 
 from __future__ import annotations
 
+import gc
 from collections import deque
 
 import numpy as np
@@ -30,3 +34,49 @@ class RollingStats:
         """Forget everything."""
         self._values.clear()
         self.maximum = 0.0
+
+
+class SlackCollector:
+    """Python's cyclic garbage collector run between ticks, never inside one.
+
+    CPython collects the youngest objects whenever 700 more were allocated than freed, in
+    whatever code happens to allocate then: a tick, or the event loop's turns just before a
+    deadline. :meth:`take` raises that automatic threshold far above what the process
+    allocates between two ticks (it stays as a safety net), and :meth:`collect`, called
+    right after each tick, runs the collection the normal thresholds would have run by then.
+    Objects alive since start-up are frozen (``gc.freeze``) and cost nothing to collect.
+    """
+
+    #: Automatic young collections only past this many objects (normally never reached).
+    SAFETY_THRESHOLD = 100_000
+
+    def __init__(self) -> None:
+        self._thresholds: tuple[int, int, int] | None = None
+        self.collections = [0, 0, 0]
+
+    def take(self) -> None:
+        """Move the young collections to :meth:`collect`."""
+        if self._thresholds is None:
+            young, middle, old = gc.get_threshold()
+            self._thresholds = (young, middle, old)
+            gc.set_threshold(max(young, self.SAFETY_THRESHOLD), middle, old)
+
+    def release(self) -> None:
+        """Restore the thresholds found by :meth:`take`."""
+        if self._thresholds is not None:
+            gc.set_threshold(*self._thresholds)
+            self._thresholds = None
+
+    def collect(self) -> None:
+        """The collection due by the normal thresholds, if any (the oldest generation due)."""
+        if self._thresholds is None or not gc.isenabled():
+            return
+        young, middle, old = self._thresholds
+        counts = gc.get_count()
+        if counts[0] <= young:
+            return
+        # As CPython picks: the oldest generation whose count passed its threshold (it also
+        # puts off full passes until enough objects survived; here they are few, and frozen).
+        generation = 2 if counts[2] > old else 1 if counts[1] > middle else 0
+        gc.collect(generation)
+        self.collections[generation] += 1

@@ -189,6 +189,23 @@ class Plant:
         self._kernel_call(self._y, self._kernel_atol, t_end, u_target, lag_s)
         return float(self._y[2 * self.chain.n])
 
+    def rehearse_lagged(self, u_start: float, u_target: float, lag_s: float, dt: float) -> None:
+        """``step_lagged``'s compiled call on a scratch copy of the state; changes nothing.
+
+        The daemon's loop runs it just before a tick (issue 12), so that the tick's own step
+        finds the code and data in the CPU's caches. Raises as ``step_lagged`` would.
+        """
+        if self.integrator != "rodas3":
+            return
+        scratch = self._y.copy()
+        scratch[2 * self.chain.n] = u_start
+        self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED  # step_lagged and _advance set it anyway
+        kept = self._t, self._kernel_h, self._theta, self._qdot, self.rhs_evaluations
+        try:
+            self._kernel_call(scratch, self._kernel_atol, self._t + dt, u_target, lag_s)
+        finally:
+            self._t, self._kernel_h, self._theta, self._qdot, self.rhs_evaluations = kept
+
     def _kernel_call(
         self, y: Vector, atol: Vector, t_end: float, u_target: float, lag_s: float
     ) -> None:

@@ -81,6 +81,14 @@ class Rig(ABC):
         """Let a simulated plant catch up with the loop's clock (no-op on real devices)."""
         return None
 
+    def rehearse(self, now_s: float) -> None:
+        """A dry run of the work the next tick's ``advance`` will do, changing nothing.
+
+        Called just before a tick to warm the CPU's caches (the sim rig steps its plant on a
+        scratch copy); rigs with no work of their own in a tick do nothing.
+        """
+        return None
+
     @abstractmethod
     def read(self) -> RigSample | None:
         """The newest sample, or ``None`` if none has arrived yet. Never waits."""

@@ -142,6 +142,18 @@ class SimRig(Rig):
         self._last_s = now_s
         self._measure(now_s)
 
+    def rehearse(self, now_s: float) -> None:
+        """The plant's step to ``now_s`` on a scratch copy of its state (warms the caches)."""
+        span = min(now_s - self._last_s, _MAX_CATCH_UP_S)
+        if span <= 0 or self.lag_s <= 0:
+            return
+        m0, m1, m2 = self._moment_per_bar
+        p0, p1, p2 = self._pressures
+        g0, g1, g2 = self._goal
+        self.plant.rehearse_lagged(m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2,
+                                   self.lag_s, span)
+        self.regulators.volts_of(g0, g1, g2)  # what actuate computes
+
     def _measure(self, now_s: float) -> None:
         noise = 0.0
         if self.noise_rad > 0:

@@ -250,3 +250,38 @@ async def test_a_stalled_loop_counts_its_missed_ticks_records_them_and_does_not_
     gaps = np.diff(ticks)
     assert gaps[4] > 0.1
     assert np.all(gaps[5:] > 0.5 * PERIOD)
+
+
+@pytest.mark.parametrize("law", ["compact", "pid"])
+def test_a_rehearsed_tick_commands_and_measures_exactly_what_an_unrehearsed_one_does(
+    law: str,
+) -> None:
+    # The loop rehearses every tick just before its deadline to warm the caches (issue 12):
+    # two twins, one rehearsed (twice) before each tick, must stay identical to the bit,
+    # through a setpoint ramp, a disturbance's onset inside a tick, and the slew limit.
+    from labd.model import Disturbance
+
+    twins = [make(), make()]
+    for daemon, rig, clock in twins:
+        if law == "pid":
+            daemon.set_controller("pid", {"Kp": 2e-4, "Kv": 0.0, "Ki": 2e-3})
+        daemon.set_setpoint(0.7, ramp_s=0.5)
+        running(daemon, clock)
+    history: list[list[tuple[Any, ...]]] = [[], []]
+    for k in range(160):
+        for index, (daemon, rig, clock) in enumerate(twins):
+            clock.now += PERIOD
+            if k == 60:
+                rig.set_disturbance(Disturbance("tip_moment", 4e-4,
+                                                rig.plant_time_s(clock.now) + 0.01))
+            if k == 100:
+                daemon.set_setpoint(0.3)
+            if index == 1:
+                daemon.rehearse(clock.now)
+                daemon.rehearse(clock.now)
+            s = daemon.tick(clock.now, clock.now)
+            history[index].append((s.state, s.theta, s.theta_dot, s.u, s.u_applied,
+                                   s.pressures_bar, s.estimate, s.q, s.saturation))
+    assert history[0] == history[1]
+    assert twins[0][0].state is State.RUNNING, twins[0][0].fault
+    assert len({row[5] for row in history[0]}) > 100  # the command really moved
