@@ -668,7 +668,8 @@ class Daemon:
                 # turns meanwhile have pushed some of it out of the nearest caches.
                 while self.clock() < deadline - REHEARSE_AGAIN_S:
                     await asyncio.sleep(0)
-                self.rehearse(deadline)
+                if deadline - self.clock() > REHEARSE_AGAIN_S - FINAL_SPIN_S:
+                    self.rehearse(deadline)  # unless a turn of the event loop took too long
             else:
                 self.rehearsals_skipped += 1
             while self.clock() < deadline - FINAL_SPIN_S:

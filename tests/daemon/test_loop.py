@@ -262,7 +262,7 @@ def test_a_rehearsed_tick_commands_and_measures_exactly_what_an_unrehearsed_one_
     from labd.model import Disturbance
 
     twins = [make(), make()]
-    for daemon, rig, clock in twins:
+    for daemon, _rig, clock in twins:
         if law == "pid":
             daemon.set_controller("pid", {"Kp": 2e-4, "Kv": 0.0, "Ki": 2e-3})
         daemon.set_setpoint(0.7, ramp_s=0.5)
