@@ -20,6 +20,7 @@ import asyncio
 import csv
 import itertools
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -29,6 +30,12 @@ from pathlib import Path
 import httpx
 import websockets
 from _serve import TOKEN, start_serve, wait_ready
+
+
+def cpu_s(pid: int) -> float:
+    """User and system CPU time the process has used [s]."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mib(pid: int) -> float:
@@ -86,7 +93,9 @@ async def main() -> None:
             tasks = [asyncio.create_task(reader(url, stop, counts, i, i < slow_clients))
                      for i in range(clients)]
             started = time.monotonic()
-            ticks0 = (await http.get("/api/status")).json()["timing"]["ticks"]
+            first = (await http.get("/api/status")).json()
+            ticks0, control_pid = first["timing"]["ticks"], first["control"]["pid"]
+            cpu0 = cpu_s(control_pid)
             while (elapsed := time.monotonic() - started) < seconds:
                 await asyncio.sleep(1.0)
                 second = int(elapsed)
@@ -104,6 +113,7 @@ async def main() -> None:
                                    rss_mib(pids["api"]["pid"])))
             status = (await http.get("/api/status")).json()
             elapsed = time.monotonic() - started
+            control_cpu = (cpu_s(control_pid) - cpu0) / elapsed
             stop.set()
             await asyncio.gather(*tasks)
             await http.post("/api/runs/current/stop")
@@ -136,7 +146,8 @@ async def main() -> None:
     print(f"profile {profile}, {clients} WebSocket clients ({slow_clients} slow), "
           f"{elapsed:.0f} s RUNNING (state at the end {status['state']}), "
           f"{changes} setpoint/gain changes")
-    print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}")
+    print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}; the "
+          f"control process used {100 * control_cpu:.1f} % of a core")
     if "rehearsed" in timing:  # since issue 12 (Daemon.rehearse, SlackCollector)
         print(f"rehearsed {timing['rehearsed']} ticks, {timing['not_rehearsed']} not (too little "
               f"time left); collections between ticks (gen 0, 1, 2) {timing['gc_between_ticks']}")
