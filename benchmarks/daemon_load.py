@@ -6,7 +6,8 @@ Run by hand:
                                                              # one slow, gains every second,
                                                              # recorded (issue 6)
 Reports the loop's own period error, compute time and sensor-to-actuator latency (p50/p99/max
-from GET /api/status), overruns, the messages each client received, the daemon's resident
+from GET /api/status), overruns, the ticks rehearsed before their deadline and the garbage
+collections run between ticks, the messages each client received, the daemon's resident
 memory over time, whether the run record has a row for every tick and every change as an
 event, and the e-stop round trip (POST /api/estop until its reply; the daemon vents before it
 replies), measured from this process over loopback after the load phase.
@@ -19,6 +20,7 @@ import asyncio
 import csv
 import itertools
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -28,6 +30,12 @@ from pathlib import Path
 import httpx
 import websockets
 from _serve import TOKEN, start_serve, wait_ready
+
+
+def cpu_s(pid: int) -> float:
+    """User and system CPU time the process has used [s]."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mib(pid: int) -> float:
@@ -85,7 +93,9 @@ async def main() -> None:
             tasks = [asyncio.create_task(reader(url, stop, counts, i, i < slow_clients))
                      for i in range(clients)]
             started = time.monotonic()
-            ticks0 = (await http.get("/api/status")).json()["timing"]["ticks"]
+            first = (await http.get("/api/status")).json()
+            ticks0, control_pid = first["timing"]["ticks"], first["control"]["pid"]
+            cpu0 = cpu_s(control_pid)
             while (elapsed := time.monotonic() - started) < seconds:
                 await asyncio.sleep(1.0)
                 second = int(elapsed)
@@ -103,6 +113,7 @@ async def main() -> None:
                                    rss_mib(pids["api"]["pid"])))
             status = (await http.get("/api/status")).json()
             elapsed = time.monotonic() - started
+            control_cpu = (cpu_s(control_pid) - cpu0) / elapsed
             stop.set()
             await asyncio.gather(*tasks)
             await http.post("/api/runs/current/stop")
@@ -135,7 +146,11 @@ async def main() -> None:
     print(f"profile {profile}, {clients} WebSocket clients ({slow_clients} slow), "
           f"{elapsed:.0f} s RUNNING (state at the end {status['state']}), "
           f"{changes} setpoint/gain changes")
-    print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}")
+    print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}; the "
+          f"control process used {100 * control_cpu:.1f} % of a core")
+    if "rehearsed" in timing:  # since issue 12 (Daemon.rehearse, SlackCollector)
+        print(f"rehearsed {timing['rehearsed']} ticks, {timing['not_rehearsed']} not (too little "
+              f"time left); collections between ticks (gen 0, 1, 2) {timing['gc_between_ticks']}")
     for key in ("period_error_ms", "compute_ms", "latency_ms"):
         v = timing[key]
         print(f"{key:16s} p50 {v['p50']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
