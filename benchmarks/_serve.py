@@ -21,14 +21,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_serve(profile: str = "sim") -> tuple[subprocess.Popen[bytes], str, Path]:
+def start_serve(profile: str = "sim", extra_args: tuple[str, ...] = ()
+                ) -> tuple[subprocess.Popen[bytes], str, Path]:
     """Start the daemon; returns the process, its base URL and its data folder."""
     port = free_port()
     data = Path(tempfile.mkdtemp(prefix="labd-bench-"))
     env = dict(os.environ, LABD_TOKEN=TOKEN, LABD_DATA_DIR=str(data))
     labd = Path(sys.executable).with_name("labd")
     proc = subprocess.Popen([str(labd), "serve", "--profile", profile, "--port", str(port),
-                             "--no-viz"], env=env, stdout=subprocess.DEVNULL,
+                             "--no-viz", *extra_args], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     return proc, f"http://127.0.0.1:{port}", data
 

@@ -71,13 +71,17 @@ async def main() -> None:
     parser.add_argument("--clients", type=int)
     parser.add_argument("--slow-clients", type=int)
     parser.add_argument("--profile")
+    parser.add_argument("--cpu-wakeup-latency-us", type=int, default=None,
+                        help="passed to labd serve (0: idle CPUs poll; see the README)")
     args = parser.parse_args()
     seconds = args.seconds or (600.0 if args.soak else 60.0)
     clients = args.clients or (20 if args.soak else 10)
     slow_clients = args.slow_clients if args.slow_clients is not None else (1 if args.soak else 0)
     profile = args.profile or ("emulated" if args.soak else "sim")
     change_gains = args.soak
-    proc, base, data = start_serve(profile)
+    extra = (() if args.cpu_wakeup_latency_us is None
+             else ("--cpu-wakeup-latency-us", str(args.cpu_wakeup_latency_us)))
+    proc, base, data = start_serve(profile, extra)
     headers = {"Authorization": f"Bearer {TOKEN}"}
     memory: list[tuple[float, float, float]] = []
     changes = 0

@@ -34,6 +34,11 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--no-realtime", action="store_true",
                        help="leave the loop's thread at normal priority and memory unlocked "
                        "(by default labd asks for SCHED_FIFO and mlockall, and says if refused)")
+    serve.add_argument("--cpu-wakeup-latency-us", type=int, default=None, metavar="N",
+                       help="while the loop runs, no CPU idles in a state slower to leave than "
+                       "N us (/dev/cpu_dma_latency, as cyclictest holds it; 0 = idle CPUs poll: "
+                       "a tick's tail latency drops, an idle core's power is spent). Default: "
+                       "leave the machine's idle states alone")
     serve.set_defaults(handler=_serve)
 
     estop = subparsers.add_parser(
@@ -58,7 +63,8 @@ def _serve(args: argparse.Namespace) -> int:
                                              port=args.port, viz=not args.no_viz,
                                              viz_port=args.viz_port,
                                              estop_port=args.estop_port,
-                                             realtime=not args.no_realtime)
+                                             realtime=not args.no_realtime,
+                                             cpu_wakeup_latency_us=args.cpu_wakeup_latency_us)
         from labd.profiles import load_profile
 
         load_profile(settings.profile)

@@ -10,6 +10,7 @@ from labd.core._errors import (
 from labd.core._net import host_of, is_loopback, same_origin_refusal
 from labd.core._realtime import (
     LOOP_PRIORITY,
+    WakeupLatency,
     lock_memory,
     normal_thread_priority,
     raise_thread_priority,
@@ -28,6 +29,7 @@ __all__ = [
     "ProfileError",
     "Reference",
     "ScenarioError",
+    "WakeupLatency",
     "host_of",
     "is_loopback",
     "lock_memory",

@@ -8,6 +8,13 @@
   proactive reclaim (DAMON ``pageout`` of memory idle for a minute, on these machines) cannot
   turn cold code into a major fault inside a tick; the resident size does not grow.
 
+- ``/dev/cpu_dma_latency`` (asked for, ``labd serve --cpu-wakeup-latency-us N``): the kernel's
+  PM QoS request, as cyclictest makes it: no CPU idles in a state slower to leave than N us.
+  At 0 an idle CPU polls instead of halting; in a virtual machine the host then keeps the
+  vCPU running, and a tick after 25 ms asleep no longer starts on caches another guest has
+  emptied (measured in the README, "the sim profile's loop"). It costs an idle core's power,
+  for every core, while the daemon runs: a choice for a bench PC, not the default.
+
 Each returns None or why it could not be done: the daemon runs either way and says so.
 """
 
@@ -73,6 +80,35 @@ def lock_memory() -> str | None:
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
         return f"mlockall failed: {os.strerror(ctypes.get_errno())}"
     return None
+
+
+class WakeupLatency:
+    """A held request that no CPU idles in a state slower to leave than ``microseconds``."""
+
+    def __init__(self) -> None:
+        self._fd: int | None = None
+
+    def hold(self, microseconds: int) -> str | None:
+        """Ask for it (kept while held); None, or why not."""
+        self.release()
+        try:
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY | os.O_CLOEXEC)
+        except OSError as exc:
+            return (f"CPU wake-up latency not held ({exc.strerror}): /dev/cpu_dma_latency "
+                    "needs root or write access to it")
+        try:
+            os.write(fd, int(microseconds).to_bytes(4, sys.byteorder, signed=True))
+        except OSError as exc:
+            os.close(fd)
+            return f"CPU wake-up latency of {microseconds} us refused ({exc.strerror})"
+        self._fd = fd
+        return None
+
+    def release(self) -> None:
+        """Drop the request (closing the file is what ends it)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def unlock_memory() -> None:

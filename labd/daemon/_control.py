@@ -28,6 +28,7 @@ from pydantic import ValidationError
 from labd import __version__
 from labd.core import (
     LOOP_PRIORITY,
+    WakeupLatency,
     lock_memory,
     normal_thread_priority,
     raise_thread_priority,
@@ -112,7 +113,9 @@ class ControlService:
         self.socket_path = socket_path
         self.restart_note = restart_note
         self.realtime: dict[str, Any] = {"priority": None, "memory_locked": False,
+                                         "cpu_wakeup_latency_us": None,
                                          "problems": ["not asked (--no-realtime)"]}
+        self._wakeup_latency = WakeupLatency()
         self.daemon: Daemon | None = None
         self.recorder: RunRecorder | None = None
         self._links: set[_Link] = set()
@@ -190,11 +193,16 @@ class ControlService:
     def go_realtime(self) -> None:
         """SCHED_FIFO for the calling thread (the loop's) and locked memory, where allowed."""
         priority_problem, memory_problem = raise_thread_priority(), lock_memory()
-        problems = [p for p in (priority_problem, memory_problem) if p is not None]
+        wanted = self.settings.cpu_wakeup_latency_us
+        latency_problem = None if wanted is None else self._wakeup_latency.hold(wanted)
+        problems = [p for p in (priority_problem, memory_problem, latency_problem)
+                    if p is not None]
         for problem in problems:
             log.warning("real-time: %s", problem)
         self.realtime = {"priority": LOOP_PRIORITY if priority_problem is None else None,
-                         "memory_locked": memory_problem is None, "problems": problems}
+                         "memory_locked": memory_problem is None,
+                         "cpu_wakeup_latency_us": wanted if latency_problem is None else None,
+                         "problems": problems}
         self._realtime_taken = True
 
     def start_loop(self) -> None:
@@ -230,6 +238,7 @@ class ControlService:
         if self._realtime_taken:
             normal_thread_priority()
             unlock_memory()
+            self._wakeup_latency.release()
 
     async def _claim_socket(self) -> None:
         path = self.socket_path

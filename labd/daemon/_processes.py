@@ -426,6 +426,8 @@ def _banner(settings: Settings, name: str, tier: str, control: dict[str, Any],
     if realtime.get("priority"):
         loop = f"SCHED_FIFO {realtime['priority']}" + (
             ", memory locked" if realtime.get("memory_locked") else ", memory not locked")
+        if realtime.get("cpu_wakeup_latency_us") is not None:
+            loop += f", CPU wake-up latency held at {realtime['cpu_wakeup_latency_us']} us"
     else:
         loop = "normal priority"
     print(f"labd serve: control process {control.get('pid')} ({loop}); API process "

@@ -21,7 +21,9 @@ class Settings:
     ``estop_port``: the control process's own e-stop listener (``POST /api/estop`` on the
     API's host, out of reach of the API's load); 0 picks a free port.
     ``realtime``: run the loop's thread under SCHED_FIFO with memory locked, where the
-    process may (``labd serve`` does, unless ``--no-realtime``).
+    process may (``labd serve`` does, unless ``--no-realtime``). ``cpu_wakeup_latency_us``:
+    with ``realtime``, hold ``/dev/cpu_dma_latency`` at this many microseconds (None: leave the
+    machine's idle states alone; see ``labd.core.WakeupLatency``).
     ``allowed_hosts``: names the API answers to besides loopback and the bound address
     (``LABD_ALLOWED_HOSTS``, comma-separated); ``allowed_origins``: web pages of other origins
     that may read the telemetry WebSocket (``LABD_ALLOWED_ORIGINS``).
@@ -38,6 +40,7 @@ class Settings:
     viz: bool = True
     estop_port: int = 0
     realtime: bool = False
+    cpu_wakeup_latency_us: int | None = None
     allowed_hosts: tuple[str, ...] = ()
     allowed_origins: tuple[str, ...] = ()
 
@@ -45,7 +48,7 @@ class Settings:
     def from_environment(
         cls, *, profile: str = "sim", host: str = "127.0.0.1", port: int = 8000,
         viz: bool = True, viz_port: int | None = None, estop_port: int | None = None,
-        realtime: bool = False,
+        realtime: bool = False, cpu_wakeup_latency_us: int | None = None,
     ) -> Settings:
         """The environment's settings (``LABD_TOKEN``, ``LABD_DATA_DIR``, the ports); checked."""
         token = os.environ.get("LABD_TOKEN", "")
@@ -60,9 +63,12 @@ class Settings:
             viz_port = _port("LABD_VIZ_PORT")
         if estop_port is None:
             estop_port = _port("LABD_ESTOP_PORT")
+        if cpu_wakeup_latency_us is not None and not 0 <= cpu_wakeup_latency_us <= 1_000_000:
+            raise ConfigError("--cpu-wakeup-latency-us", str(cpu_wakeup_latency_us),
+                              "must be 0 to 1000000 microseconds")
         return cls(profile=profile, host=host, port=port, token=token, token_generated=generated,
                    data_dir=data_dir, viz=viz, viz_port=viz_port, estop_port=estop_port,
-                   realtime=realtime,
+                   realtime=realtime, cpu_wakeup_latency_us=cpu_wakeup_latency_us,
                    allowed_hosts=_names("LABD_ALLOWED_HOSTS"),
                    allowed_origins=_names("LABD_ALLOWED_ORIGINS"))
 

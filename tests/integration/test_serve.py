@@ -9,6 +9,7 @@ import resource
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -156,6 +157,34 @@ def test_the_loop_thread_runs_real_time_where_allowed_and_says_what_it_got(tmp_p
         control = status["control"]["pid"]
         assert set(scheduling_policies(control).values()) == {os.SCHED_OTHER}
         assert locked_kib(control) == 0
+
+
+def read_cpu_wakeup_latency_us() -> int:
+    """The kernel's PM QoS CPU latency now: the smallest of the requests held."""
+    with open("/dev/cpu_dma_latency", "rb") as qos:
+        return int.from_bytes(qos.read(4), sys.byteorder, signed=True)
+
+
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.R_OK | os.W_OK),
+                    reason="/dev/cpu_dma_latency is root's (the refused case is said in status)")
+def test_the_cpu_wake_up_latency_is_held_while_asked_and_released_after(tmp_path) -> None:
+    before = read_cpu_wakeup_latency_us()
+    with Served(tmp_path, extra_args=("--cpu-wakeup-latency-us", "7")) as daemon:
+        realtime = daemon.status()["realtime"]
+        assert realtime["cpu_wakeup_latency_us"] == 7, realtime
+        assert read_cpu_wakeup_latency_us() <= 7  # the kernel has the request
+        assert "CPU wake-up latency held at 7 us" in daemon.log_path.read_text()
+    assert read_cpu_wakeup_latency_us() == before  # the daemon gone, so is its request
+
+
+def test_a_wake_up_latency_out_of_range_is_one_clear_line(tmp_path) -> None:
+    result = subprocess.run([sys.executable, "-m", "labd", "serve", "--no-viz",
+                             "--cpu-wakeup-latency-us", "-1"],
+                            capture_output=True, text=True, timeout=60,
+                            env={**os.environ, "LABD_DATA_DIR": str(tmp_path)})
+    assert result.returncode == 2
+    assert "--cpu-wakeup-latency-us" in result.stderr and "0 to 1000000" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "runs").exists()
 
 
 @pytest.mark.skipif(shutil.which("setpriv") is None or os.geteuid() != 0,

@@ -283,7 +283,9 @@ async function pollStatus() {
   const rt = st.realtime;
   if (rt) {
     const got = [rt.priority ? `SCHED_FIFO ${rt.priority}` : "normal priority",
-                 rt.memory_locked ? "memory locked" : "memory not locked"].join(", ");
+                 rt.memory_locked ? "memory locked" : "memory not locked",
+                 ...(rt.cpu_wakeup_latency_us == null ? []
+                     : [`CPU wake-up ≤ ${rt.cpu_wakeup_latency_us} µs`])].join(", ");
     $("realtime-readout").textContent = `loop: ${got}`;
     $("realtime-readout").title = (rt.problems ?? []).join("\n");
     $("realtime-readout").dataset.realtime = rt.priority && rt.memory_locked ? "yes" : "no";
