@@ -352,10 +352,17 @@ async def supervise(settings: Settings, profile_source: str) -> int:
         loop.add_signal_handler(sig, stop.set)
     control = _Child("control", base)
     api = _Child("api", base)
-    # Side by side: the API's link waits for the control socket (imports take seconds).
-    started = await asyncio.gather(control.start(), api.start(), return_exceptions=True)
-    failures = [r for r in started if isinstance(r, BaseException)]
+    # Side by side: the API's link waits for the control socket (imports take seconds). The
+    # first failure ends the start: an API left waiting for a control process that refused
+    # (a device that cannot be opened) would hold the user's one line back for a minute.
+    starting = [asyncio.create_task(control.start()), asyncio.create_task(api.start())]
+    await asyncio.wait(starting, return_when=asyncio.FIRST_EXCEPTION)
+    failures: list[BaseException] = [
+        error for attempt in starting if attempt.done() and (error := attempt.exception())]
     if failures:
+        for attempt in starting:
+            attempt.cancel()
+        await asyncio.gather(*starting, return_exceptions=True)
         await api.stop()
         await control.stop()
         # The control process's reason first: an API that lost its control says less.
@@ -364,7 +371,7 @@ async def supervise(settings: Settings, profile_source: str) -> int:
             raise failed
         print(f"labd serve: {failed}", file=sys.stderr, flush=True)
         return 1
-    control_info, api_info = started
+    control_info, api_info = (attempt.result() for attempt in starting)
     assert isinstance(control_info, dict) and isinstance(api_info, dict)
     _banner(settings, profile.name, profile.tier, control_info, api_info)
     restarts: deque[float] = deque()
