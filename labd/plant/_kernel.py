@@ -108,16 +108,7 @@ def _cholesky_solve(A: Matrix, b: Vector, out: Vector) -> bool:
             for k in range(j):
                 acc -= A[i, k] * A[j, k]
             A[i, j] = acc / A[j, j]
-    for i in range(n):
-        acc = b[i]
-        for k in range(i):
-            acc -= A[i, k] * out[k]
-        out[i] = acc / A[i, i]
-    for i in range(n - 1, -1, -1):
-        acc = out[i]
-        for k in range(i + 1, n):
-            acc -= A[k, i] * out[k]
-        out[i] = acc / A[i, i]
+    _cholesky_resolve(A, b, out)
     return True
 
 
