@@ -155,7 +155,9 @@ async def main() -> None:
     if "rehearsed" in timing:  # since issue 12 (Daemon.rehearse, SlackCollector)
         print(f"rehearsed {timing['rehearsed']} ticks, {timing['not_rehearsed']} not (too little "
               f"time left); collections between ticks (gen 0, 1, 2) {timing['gc_between_ticks']}")
-    for key in ("period_error_ms", "compute_ms", "latency_ms"):
+    for key in ("period_error_ms", "compute_ms", "latency_ms", "plant_step_ms"):
+        if key not in timing:  # plant_step_ms: the sim profile, since issue 12's last round
+            continue
         v = timing[key]
         print(f"{key:16s} p50 {v['p50']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")
     print(f"messages per fast client: min {min(counts[slow_clients:])}, "

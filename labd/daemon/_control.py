@@ -479,6 +479,8 @@ class ControlService:
             self._timing = {"period_error_ms": daemon.period_error.summary(),
                             "compute_ms": daemon.compute.summary(),
                             "latency_ms": daemon.latency.summary()}
+            if isinstance(daemon.rig, SimRig):  # its step runs between ticks, not in them
+                self._timing["plant_step_ms"] = daemon.plant_step.summary()
         s = daemon.last
         u, actuation = daemon.command
         sp = daemon.setpoint

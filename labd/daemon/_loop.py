@@ -175,6 +175,8 @@ class Daemon:
         self.subscribers: list[Subscriber] = []
         self.period_error = RollingStats()
         self.compute = RollingStats()
+        #: A simulated plant's step, computed between ticks (``_prepare_plant``) [ms].
+        self.plant_step = RollingStats()
         self.latency = RollingStats()
         self.overruns = 0
         self.ticks = 0
@@ -430,7 +432,9 @@ class Daemon:
         self._last_tick_s = now
         if deadline is not None:
             self.period_error.add(1e3 * max(0.0, now - deadline))
-        self.rig.advance(now)
+        # A simulated plant is sampled at the tick's scheduled time (the loop computed its
+        # motion until then in the slack, ``Rig.prepare``); real devices ignore it.
+        self.rig.advance(deadline if deadline is not None else now)
         sample, problem = self._take_sample(now)
         self._missing_ticks = self._missing_ticks + 1 if problem else 0
         device_problem = self.rig.problem()
@@ -694,12 +698,29 @@ class Daemon:
             except Exception as exc:  # a bug in a tick is a fault, never a dead loop
                 log.exception("tick failed")
                 self._enter_fault(f"internal error in the control tick: {exc!r}")
+            self._prepare_plant(deadline + period)
             for work in self.slack_work:
                 try:
                     work()
                 except Exception:
                     log.exception("work between ticks failed")
             deadline += period
+
+    def _prepare_plant(self, until: float) -> None:
+        """A simulated plant's motion until the next tick, computed now, between ticks.
+
+        The bench's robot moves between ticks by itself; the sim rig's plant moves here,
+        under the command the tick just wrote, so the tick's compute time is the daemon's
+        own work, as on the bench. Its cost is kept apart (``plant_step``).
+        """
+        started = time.perf_counter()
+        try:
+            computed = self.rig.prepare(until)
+        except Exception:  # the tick's own step meets any problem, and faults on it
+            log.exception("the plant's step between ticks failed")
+            return
+        if computed:
+            self.plant_step.add(1e3 * (time.perf_counter() - started))
 
     def stop(self) -> None:
         """Ask ``run`` to return after the present tick; vent."""

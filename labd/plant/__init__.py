@@ -2,12 +2,13 @@
 
 from labd.plant import _kernel as kernel
 from labd.plant._dynamics import Derivative, StateRate, StiffRate, derivative, ros2_step
-from labd.plant._plant import INTEGRATORS, IntegratorName, Plant, chain_arrays
+from labd.plant._plant import INTEGRATORS, IntegratorName, LaggedStep, Plant, chain_arrays
 
 __all__ = [
     "INTEGRATORS",
     "Derivative",
     "IntegratorName",
+    "LaggedStep",
     "Plant",
     "StateRate",
     "StiffRate",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -25,6 +25,18 @@ def chain_arrays(chain: Chain) -> tuple[Matrix, Vector, Vector]:
     """``(c_ij, l_i, sum_k m_k a_ki)``: the chain as the kernel reads it."""
     return (np.ascontiguousarray(chain.coupling), np.ascontiguousarray(chain.lengths),
             np.ascontiguousarray(chain.gravity_arm))
+
+class LaggedStep(NamedTuple):
+    """A step computed ahead (``Plant.step_lagged_ahead``): where it started and ended."""
+
+    generation: int
+    t_start: float
+    t_end: float
+    y: Vector
+    h: float
+    theta: float
+    evaluations: int
+
 
 IntegratorName = Literal["ros2", "rodas3", "rk23", "radau"]
 INTEGRATORS: tuple[str, ...] = ("ros2", "rodas3", "rk23", "radau")
@@ -73,6 +85,8 @@ class Plant:
         self._stiffness_block = chain.stiffness * np.eye(chain.n)
         self._damping_block = chain.damping * np.eye(chain.n)
         self._qdot: Vector | None = None  # M(q)^-1 p, computed when first asked for
+        # Counts the changes of state or parameters (a step ahead starts from one of them).
+        self._generation = 0
         self.rhs_evaluations = 0
         #: ``rodas3``: a step ending with a joint bent further [rad] raises FloatingPointError.
         self.joint_limit_rad = math.inf
@@ -150,6 +164,7 @@ class Plant:
 
     def set_disturbance(self, disturbance: Disturbance) -> None:
         """Replace the disturbance (takes effect from its own onset time)."""
+        self._generation += 1
         self.disturbance = disturbance
         if self.integrator == "rodas3":
             self._kernel_disturbance()
@@ -163,6 +178,7 @@ class Plant:
         """Advance ``dt`` seconds holding the input at ``u`` (zero-order hold)."""
         if not (math.isfinite(u) and math.isfinite(dt)) or dt <= 0:
             raise ValueError(f"step needs finite u and dt > 0, got u = {u}, dt = {dt}")
+        self._generation += 1
         t_end = self._t + dt
         onset = self.disturbance.onset_s
         # The onset is a discontinuity: end a sub-interval on it, never step across it.
@@ -176,12 +192,8 @@ class Plant:
         ``u(t) = u_target + (u_start - u_target) exp(-t / lag_s)``: a first-order regulator
         lag, integrated with the plant (``rodas3`` only). Returns ``u`` at the end.
         """
-        if self.integrator != "rodas3":
-            raise ValueError("step_lagged needs the rodas3 integrator")
-        if not (math.isfinite(u_start) and math.isfinite(u_target) and math.isfinite(lag_s)
-                and math.isfinite(dt) and dt > 0 and lag_s > 0):
-            values = (u_start, u_target, lag_s, dt)
-            raise ValueError(f"step_lagged needs finite inputs, dt > 0 and lag_s > 0, got {values}")
+        self._check_lagged(u_start, u_target, lag_s, dt)
+        self._generation += 1
         # The kernel lands a step on the disturbance's onset by itself.
         self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED
         self._y[2 * self.chain.n] = u_start
@@ -189,22 +201,59 @@ class Plant:
         self._kernel_call(self._y, self._kernel_atol, t_end, u_target, lag_s)
         return float(self._y[2 * self.chain.n])
 
+    def _check_lagged(self, u_start: float, u_target: float, lag_s: float, dt: float) -> None:
+        if self.integrator != "rodas3":
+            raise ValueError("step_lagged needs the rodas3 integrator")
+        if not (math.isfinite(u_start) and math.isfinite(u_target) and math.isfinite(lag_s)
+                and math.isfinite(dt) and dt > 0 and lag_s > 0):
+            values = (u_start, u_target, lag_s, dt)
+            raise ValueError(f"step_lagged needs finite inputs, dt > 0 and lag_s > 0, got {values}")
+
     def rehearse_lagged(self, u_start: float, u_target: float, lag_s: float, dt: float) -> None:
         """``step_lagged``'s compiled call on a scratch copy of the state; changes nothing.
 
         The daemon's loop runs it just before a tick (issue 12), so that the tick's own step
         finds the code and data in the CPU's caches. Raises as ``step_lagged`` would.
         """
-        if self.integrator != "rodas3":
-            return
+        if self.integrator == "rodas3":
+            self.step_lagged_ahead(u_start, u_target, lag_s, dt)
+
+    def step_lagged_ahead(
+        self, u_start: float, u_target: float, lag_s: float, dt: float
+    ) -> LaggedStep:
+        """``step_lagged`` computed on a scratch copy of the state, to :meth:`adopt` later.
+
+        The sim rig computes the plant's motion until the next tick in the slack between
+        ticks (issue 12); the tick then only adopts it. Changes nothing; raises as
+        ``step_lagged`` would. Adopted on the same state, the result is the one
+        ``step_lagged`` with the same arguments gives, to the bit.
+        """
+        self._check_lagged(u_start, u_target, lag_s, dt)
         scratch = self._y.copy()
         scratch[2 * self.chain.n] = u_start
-        self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED  # step_lagged and _advance set it anyway
+        self._ipar[kernel.I_LAW] = kernel.LAW_LAGGED
         kept = self._t, self._kernel_h, self._theta, self._qdot, self.rhs_evaluations
         try:
             self._kernel_call(scratch, self._kernel_atol, self._t + dt, u_target, lag_s)
+            return LaggedStep(self._generation, kept[0], self._t, scratch, self._kernel_h,
+                              self._theta if self._theta is not None else math.nan,
+                              self.rhs_evaluations - kept[4])
         finally:
             self._t, self._kernel_h, self._theta, self._qdot, self.rhs_evaluations = kept
+
+    def adopt(self, step: LaggedStep) -> bool:
+        """Take a :meth:`step_lagged_ahead` result if it started from the present state.
+
+        Returns False (and changes nothing) when the plant moved or changed since.
+        """
+        if step.generation != self._generation or step.t_start != self._t:
+            return False
+        self._generation += 1
+        self._y[:] = step.y
+        self._t, self._kernel_h, self._theta = step.t_end, step.h, step.theta
+        self._qdot = None
+        self.rhs_evaluations += step.evaluations
+        return True
 
     def _kernel_call(
         self, y: Vector, atol: Vector, t_end: float, u_target: float, lag_s: float

@@ -81,6 +81,13 @@ class Rig(ABC):
         """Let a simulated plant catch up with the loop's clock (no-op on real devices)."""
         return None
 
+    def prepare(self, until_s: float) -> bool:
+        """Between ticks: compute a simulated plant's motion until ``until_s`` (the next tick).
+
+        Returns whether it computed anything (real devices move by themselves: False).
+        """
+        return False
+
     def rehearse(self, now_s: float) -> None:
         """A dry run of the work the next tick's ``advance`` will do, changing nothing.
 

@@ -9,12 +9,13 @@ bending vector across that plane is dropped. Noise on theta models the tracker's
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from labd.hardware import RegulatorCalibration
 from labd.model import Chain, Disturbance, Vector, mass_matrix, planar_moment
-from labd.plant import Plant
+from labd.plant import LaggedStep, Plant
 from labd.rig._base import VENTED, Actuation, Rig, RigSample, as_triple
 
 #: A joint bent further than this is a model pushed past its range, not a manipulator [rad].
@@ -32,6 +33,14 @@ def _plant(chain: Chain, disturbance: Disturbance | None, *, q0: Vector | None =
                   max_step_s=0.05, rtol=3e-3, atol=3e-5)
     plant.joint_limit_rad = _MAX_JOINT_RAD  # the kernel stops there, checked with no numpy
     return plant
+
+
+class _Ahead(NamedTuple):
+    """The plant's step until ``until_s`` computed by ``SimRig.prepare``, and the pressures."""
+
+    until_s: float
+    step: LaggedStep
+    pressures: tuple[float, float, float]
 
 
 class SimRig(Rig):
@@ -75,6 +84,9 @@ class SimRig(Rig):
         self._last_s = start_s
         self._started_s = start_s
         self._sample: RigSample | None = None
+        self._ahead: _Ahead | None = None  # the step prepare computed
+        #: Ticks whose plant step ``prepare`` had computed ahead.
+        self.steps_adopted = 0
         self._diverged: str | None = None
         self._measure(start_s)
 
@@ -89,6 +101,7 @@ class SimRig(Rig):
 
     def set_disturbance(self, disturbance: Disturbance) -> None:
         """Attach or remove a disturbance; its onset is in plant time."""
+        self._ahead = None
         self.plant.set_disturbance(disturbance)
 
     @property
@@ -109,11 +122,23 @@ class SimRig(Rig):
         chain = old.chain.with_tip_mass(mass_kg)
         momentum = mass_matrix(chain, old.q) @ old.qdot
         self.plant = _plant(chain, old.disturbance, q0=old.q, p0=momentum, t0=old.t)
+        self._ahead = None
 
     def advance(self, now_s: float) -> None:
-        """Step the plant from the last call to ``now_s`` with the pressures held per sub-step."""
+        """Step the plant from the last call to ``now_s`` with the pressures held per sub-step.
+
+        A step computed ahead by :meth:`prepare` for exactly this ``now_s``, from the same
+        state and command, is adopted instead of computed again (the same numbers).
+        """
         span = min(now_s - self._last_s, _MAX_CATCH_UP_S)
+        ahead, self._ahead = self._ahead, None
         if span <= 0:
+            return
+        if ahead is not None and ahead.until_s == now_s and self.plant.adopt(ahead.step):
+            self.steps_adopted += 1
+            self._pressures = ahead.pressures
+            self._last_s = now_s
+            self._measure(now_s)
             return
         m0, m1, m2 = self._moment_per_bar
         p0, p1, p2 = self._pressures
@@ -123,9 +148,7 @@ class SimRig(Rig):
                 # (1) is linear in the pressures, so the moment relaxes with their lag.
                 self.plant.step_lagged(m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2,
                                        self.lag_s, span)
-                decay = math.exp(-span / self.lag_s)
-                self._pressures = (g0 + (p0 - g0) * decay, g1 + (p1 - g1) * decay,
-                                   g2 + (p2 - g2) * decay)
+                self._pressures = self._lagged_pressures(span)
             else:
                 self._pressures = self._goal
                 self.plant.step(m0 * g0 + m1 * g1 + m2 * g2, span)
@@ -142,16 +165,50 @@ class SimRig(Rig):
         self._last_s = now_s
         self._measure(now_s)
 
+    def _lagged_pressures(self, span: float) -> tuple[float, float, float]:
+        p0, p1, p2 = self._pressures
+        g0, g1, g2 = self._goal
+        decay = math.exp(-span / self.lag_s)
+        return g0 + (p0 - g0) * decay, g1 + (p1 - g1) * decay, g2 + (p2 - g2) * decay
+
+    def prepare(self, until_s: float) -> bool:
+        """Compute the plant's motion until ``until_s`` under the present command, ahead.
+
+        The loop calls it right after a tick, in the slack (issue 12): the plant then moves
+        between ticks, as the bench's does, and the next tick's ``advance(until_s)`` only
+        adopts the result. A new command, a vent, a disturbance or a new plant before then
+        discards it (the tick then steps the plant itself, under what is in force).
+        Returns whether it computed a step.
+        """
+        self._ahead = None
+        span = min(until_s - self._last_s, _MAX_CATCH_UP_S)
+        if span <= 0 or self.lag_s <= 0:
+            return False
+        m0, m1, m2 = self._moment_per_bar
+        p0, p1, p2 = self._pressures
+        g0, g1, g2 = self._goal
+        try:
+            step = self.plant.step_lagged_ahead(
+                m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2, self.lag_s, span)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            return True  # the tick's own step meets the divergence and reports it
+        self._ahead = _Ahead(until_s, step, self._lagged_pressures(span))
+        return True
+
     def rehearse(self, now_s: float) -> None:
-        """The plant's step to ``now_s`` on a scratch copy of its state (warms the caches)."""
+        """The plant's step to ``now_s`` on a scratch copy of its state (warms the caches).
+
+        Nothing to rehearse for the plant when :meth:`prepare` already computed that step.
+        """
         span = min(now_s - self._last_s, _MAX_CATCH_UP_S)
         if span <= 0 or self.lag_s <= 0:
             return
         m0, m1, m2 = self._moment_per_bar
         p0, p1, p2 = self._pressures
         g0, g1, g2 = self._goal
-        self.plant.rehearse_lagged(m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2,
-                                   self.lag_s, span)
+        if self._ahead is None or self._ahead.until_s != now_s:
+            self.plant.rehearse_lagged(m0 * p0 + m1 * p1 + m2 * p2,
+                                       m0 * g0 + m1 * g1 + m2 * g2, self.lag_s, span)
         self.regulators.volts_of(g0, g1, g2)  # what actuate computes
 
     def _measure(self, now_s: float) -> None:
@@ -179,6 +236,7 @@ class SimRig(Rig):
         """Arming starts from the plant as it is now, or from rest if it left its range."""
         if self._out_of_range():
             self.plant = _plant(self.plant.chain, self.plant.disturbance)
+            self._ahead = None
         self._diverged = None
 
     def read(self) -> RigSample | None:
@@ -191,9 +249,11 @@ class SimRig(Rig):
         target = (max(a, 0.0), max(b, 0.0), max(c, 0.0))  # NaN is left for volts to refuse
         volts = self.regulators.volts_of(*target)
         self._goal, self._target = target, np.array(target)
+        self._ahead = None  # computed under the command before
         return Actuation(target, volts)
 
     def vent(self) -> Actuation:
         """Targets to zero; the chambers empty with the regulators' lag."""
         self._goal, self._target = (0.0, 0.0, 0.0), np.zeros(3)
+        self._ahead = None
         return VENTED

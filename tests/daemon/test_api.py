@@ -51,13 +51,15 @@ async def wait_for(api: httpx.AsyncClient, predicate, timeout_s: float = 5.0) ->
 
 
 async def test_status_has_what_the_dashboard_needs(api) -> None:
-    status = await wait_for(api, lambda s: s["timing"]["ticks"] > 2)
+    # The sim plant's step runs between ticks (issue 12), timed apart from the tick's compute.
+    status = await wait_for(api, lambda s: s["timing"]["ticks"] > 2
+                            and s["timing"].get("plant_step_ms", {}).get("max", 0) > 0)
     for key in ("state", "simulated", "profile", "controller", "setpoint", "measurement",
                 "command", "estimate", "timing", "faults", "viz_url"):
         assert key in status
     assert status["state"] == "IDLE" and status["simulated"] is True
     assert status["controller"]["kind"] == "compact"
-    for key in ("period_error_ms", "compute_ms", "latency_ms"):
+    for key in ("period_error_ms", "compute_ms", "latency_ms", "plant_step_ms"):
         assert set(status["timing"][key]) == {"p50", "p99", "max"}
     assert (await api.get("/openapi.json")).json()["info"]["title"] == "labd"
 

@@ -285,3 +285,44 @@ def test_a_rehearsed_tick_commands_and_measures_exactly_what_an_unrehearsed_one_
     assert history[0] == history[1]
     assert twins[0][0].state is State.RUNNING, twins[0][0].fault
     assert len({row[5] for row in history[0]}) > 100  # the command really moved
+
+
+def test_the_sim_plant_stepped_between_ticks_gives_the_tick_what_it_would_compute() -> None:
+    # The loop steps the sim plant right after a tick, under the command just written, and
+    # the next tick only adopts it (issue 12: the tick's compute is then the daemon's own,
+    # as on the bench). A twin that steps in the tick must stay identical to the bit,
+    # through an e-stop between ticks (which must win over the step computed ahead), a
+    # re-arm, a disturbance, a tip mass and a late tick (deadline jumped: nothing to adopt).
+    from labd.model import Disturbance
+
+    twins = [make(), make()]
+    for daemon, _rig, clock in twins:
+        daemon.set_setpoint(0.7, ramp_s=0.5)
+        running(daemon, clock)
+    history: list[list[tuple[Any, ...]]] = [[], []]
+    for k in range(220):
+        for index, (daemon, rig, clock) in enumerate(twins):
+            clock.now += PERIOD * (3 if k == 150 else 1)
+            if k == 60:
+                rig.set_disturbance(Disturbance("tip_moment", 4e-4,
+                                                rig.plant_time_s(clock.now) + 0.01))
+            if k == 90:
+                rig.set_tip_mass(0.002)
+            s = daemon.tick(clock.now, clock.now)
+            if index == 1:
+                assert rig.prepare(clock.now + PERIOD)
+                if k == 120:
+                    daemon.estop("test")  # between ticks, after the plant's step ahead
+            elif k == 120:
+                daemon.estop("test")
+            if k == 125:
+                daemon.reset_estop("test")
+                daemon.arm("test")
+            history[index].append((s.state, s.theta, s.theta_dot, s.u, s.u_applied,
+                                   s.pressures_bar, s.estimate, s.q, s.saturation))
+    assert history[0] == history[1]
+    assert twins[0][0].state is State.RUNNING, twins[0][0].fault
+    assert [row[0] for row in history[0]][121:126] == [State.ESTOP] * 5
+    assert twins[0][1].steps_adopted == 0
+    # All but the ticks after a change between ticks (e-stop, disturbance, mass, late tick).
+    assert twins[1][1].steps_adopted >= 210

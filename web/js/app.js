@@ -277,7 +277,9 @@ async function pollStatus() {
   if (tm) {
     const q = (x) => `${fmt(x?.p50, 2)}/${fmt(x?.p99, 2)}`;
     $("timing-readout").textContent = `p50/p99: period err ${q(tm.period_error_ms)}, compute `
-      + `${q(tm.compute_ms)}, latency ${q(tm.latency_ms)} · overruns ${tm.overruns ?? "—"} · ticks ${tm.ticks ?? "—"}`;
+      + `${q(tm.compute_ms)}, latency ${q(tm.latency_ms)}`
+      + (tm.plant_step_ms ? `, sim plant's step between ticks ${q(tm.plant_step_ms)}` : "")
+      + ` · overruns ${tm.overruns ?? "—"} · ticks ${tm.ticks ?? "—"}`;
   }
   // Whether the loop got real-time scheduling and locked memory; why not, on hover.
   const rt = st.realtime;
