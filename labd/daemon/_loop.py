@@ -35,11 +35,10 @@ from labd.model import (
     Chain,
     ChamberLimits,
     Disturbance,
-    PressureCommand,
     attainable_equilibrium,
     bending_moment,
-    planar_moment,
-    pressures_for_moment,
+    limited_pressures_for_moment,
+    planar_moment_of,
 )
 from labd.profiles import Profile, max_moment_n_m
 from labd.rig import VENTED, Actuation, Rig, RigSample
@@ -68,8 +67,8 @@ class _Plan(NamedTuple):
     measurement: Measurement
     reference: Reference
     out: ControlOutput
-    command: PressureCommand
-    pressures: np.ndarray[Any, np.dtype[np.float64]]
+    clamped: bool  # the chamber limits reduced the pressures
+    pressures: tuple[float, float, float]  # [bar], within the limits and the slew limit
     slewed: bool
 
 
@@ -356,7 +355,7 @@ class Daemon:
                                       settings=settings)
         warnings = self._controller_warnings(controller, self.setpoint.theta_rad)
         if self.state is State.RUNNING:
-            controller.reset(self._measurement(), u_applied=self._u_applied)
+            controller.reset(self._measurement(controller), u_applied=self._u_applied)
         self.controller = controller
         self.warnings = warnings + open_loop_warnings(controller, self.limits)
         self._event("controller", {"kind": kind, "gains": controller.gains(),
@@ -396,7 +395,14 @@ class Daemon:
 
     # ----- one tick -----------------------------------------------------------------------
 
-    def _measurement(self) -> Measurement:
+    def _measurement(self, controller: Controller | None = None) -> Measurement:
+        """What the law (by default the present one) is given.
+
+        The full state only if the law needs it: checking arrays it would not read costs the
+        tick numpy calls.
+        """
+        if not (controller or self.controller).needs_full_state:
+            return Measurement(theta=self._theta, theta_dot=self._theta_dot, phi=self._phi)
         sample = self.rig.read()
         q = sample.q if sample is not None else None
         p = sample.p if sample is not None else None
@@ -486,7 +492,7 @@ class Daemon:
                     and not isinstance(self.controller, OpenLoopPressures)):
                 plan = self._plan(now, max(now - self._last_tick_s, 1e-6))
                 if not isinstance(plan, str):  # and the law's state rate, as advance needs
-                    u_applied = planar_moment(plan.pressures, self.c, self.setpoint.phi_rad)
+                    u_applied = planar_moment_of(*plan.pressures, self.c, self.setpoint.phi_rad)
                     self.controller.state_rate(self.controller.state, plan.measurement,
                                                plan.reference, u_applied)
         except Exception:  # the tick itself meets any problem, and faults on it
@@ -527,7 +533,7 @@ class Daemon:
         if isinstance(plan, str):
             self._enter_fault(plan)
             return
-        measurement, reference, out, command, pressures, slewed = plan
+        measurement, reference, out, clamped, pressures, slewed = plan
         try:
             self._command = self.rig.actuate(pressures)
         except ValueError as exc:
@@ -535,15 +541,14 @@ class Daemon:
             return
         # The moment the commanded pressures make along phi_d: what the law gets back, so no
         # integrator or estimate winds up on a request the chambers could not meet.
-        u_applied = planar_moment(np.asarray(self._command.pressures_bar), self.c,
-                                  self.setpoint.phi_rad)
+        u_applied = planar_moment_of(*self._command.pressures_bar, self.c, self.setpoint.phi_rad)
         self.controller.advance(dt, measurement, reference, u_applied)
         self._u = out.u
         self._u_applied = u_applied
         self._u_terms = out.terms
         self._estimate = out.estimate
         self._note_saturation(now, out.u, sum(out.terms.values()) if out.terms else out.u,
-                              u_applied, out.saturated, command.clamped, slewed)
+                              u_applied, out.saturated, clamped, slewed)
 
     def _plan(self, now: float, dt: float) -> _Plan | str:
         """The tick's law, pressure map and slew limit: the command, or a fault's reason.
@@ -559,25 +564,25 @@ class Daemon:
         if not math.isfinite(out.u):
             return f"controller: non-finite command u = {out.u}"
         try:
-            command = pressures_for_moment(out.u, self.setpoint.phi_rad, self.c, self.limits)
+            pressures, clamped = limited_pressures_for_moment(out.u, self.setpoint.phi_rad, self.c,
+                                                              self.limits)
         except ValueError as exc:  # a finite u so large that the inverse of (1) overflows
             return f"pressure map: {exc} (u = {out.u:.3g} N m)"
-        pressures = command.pressures_bar
         slewed = False
         if self.max_slew_bar_per_s is not None:
             # On floats: numpy's small calls cost most with the caches cold (the same
             # arithmetic as np.clip in float64).
             step = self.max_slew_bar_per_s * dt
-            limited = []
-            for wanted, before in zip(pressures.tolist(), self._command.pressures_bar,
-                                      strict=True):
-                value = min(max(wanted, float(before) - step), float(before) + step)
-                slewed = slewed or abs(value - wanted) > 1e-12
-                limited.append(value)
-            pressures = np.array(limited)
-        if not all(math.isfinite(x) for x in pressures.tolist()):
-            return f"pressure map: non-finite pressures {pressures}"
-        return _Plan(measurement, reference, out, command, pressures, slewed)
+            w0, w1, w2 = pressures
+            b0, b1, b2 = self._command.pressures_bar
+            pressures = (min(max(w0, b0 - step), b0 + step), min(max(w1, b1 - step), b1 + step),
+                         min(max(w2, b2 - step), b2 + step))
+            slewed = (abs(pressures[0] - w0) > 1e-12 or abs(pressures[1] - w1) > 1e-12
+                      or abs(pressures[2] - w2) > 1e-12)
+        if not (math.isfinite(pressures[0]) and math.isfinite(pressures[1])
+                and math.isfinite(pressures[2])):
+            return f"pressure map: non-finite pressures {list(pressures)}"
+        return _Plan(measurement, reference, out, clamped, pressures, slewed)
 
     def _note_saturation(self, now: float, u: float, unlimited: float, applied: float,
                          law_limited: bool, pressure_limited: bool, slewed: bool) -> None:

@@ -48,7 +48,9 @@ from labd.model._pressure import (
     bending_vector,
     chamber_pressures,
     limit_pressures,
+    limited_pressures_for_moment,
     planar_moment,
+    planar_moment_of,
     pressures_for_moment,
 )
 
@@ -82,10 +84,12 @@ __all__ = [
     "hamiltonian_gradient_q",
     "joint_positions",
     "limit_pressures",
+    "limited_pressures_for_moment",
     "mass_matrix",
     "mass_positions",
     "matrix_to_quat",
     "planar_moment",
+    "planar_moment_of",
     "potential_energy",
     "pressures_for_moment",
     "quat_from_bending",

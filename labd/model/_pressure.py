@@ -142,6 +142,12 @@ def limit_pressures(pressures_bar: Vector, limits: ChamberLimits) -> PressureCom
 
 
 def _limit_pressures(p0: float, p1: float, p2: float, limits: ChamberLimits) -> PressureCommand:
+    pressures, clamped = _limited(p0, p1, p2, limits)
+    return PressureCommand(pressures_bar=np.array(pressures), clamped=clamped)
+
+
+def _limited(p0: float, p1: float, p2: float,
+             limits: ChamberLimits) -> tuple[tuple[float, float, float], bool]:
     if not (math.isfinite(p0) and math.isfinite(p1) and math.isfinite(p2)):
         raise ValueError(f"pressures must be finite, got {np.array([p0, p1, p2])}")
     clamped = p0 < 0 or p1 < 0 or p2 < 0
@@ -153,12 +159,27 @@ def _limit_pressures(p0: float, p1: float, p2: float, limits: ChamberLimits) -> 
         scale = min(ratios)
         # The scaled chamber lands on its limit, not 1 ulp above.
         p0, p1, p2 = min(p0 * scale, m0), min(p1 * scale, m1), min(p2 * scale, m2)
-    return PressureCommand(pressures_bar=np.array([p0, p1, p2]), clamped=clamped)
+    return (p0, p1, p2), clamped
 
 
 def pressures_for_moment(u: float, phi: float, c: float, limits: ChamberLimits) -> PressureCommand:
     """Tick step 4: the minimum-pressure inverse of (1), then the chamber limits."""
     return _limit_pressures(*_chamber_pressures(u, phi, c), limits)
+
+
+def limited_pressures_for_moment(
+    u: float, phi: float, c: float, limits: ChamberLimits
+) -> tuple[tuple[float, float, float], bool]:
+    """``pressures_for_moment`` on floats: ``((P0, P1, P2), clamped)``, for the loop's tick."""
+    return _limited(*_chamber_pressures(u, phi, c), limits)
+
+
+def planar_moment_of(p0: float, p1: float, p2: float, c: float, plane_rad: float) -> float:
+    """``planar_moment`` on three floats (the loop's tick: no numpy)."""
+    _check_calibration(c)
+    bx = c * (-p0 + 0.5 * p1 + 0.5 * p2)
+    by = c * ((_SQRT3 / 2) * p1 - (_SQRT3 / 2) * p2)
+    return bx * math.cos(plane_rad) + by * math.sin(plane_rad)
 
 
 def planar_moment(pressures_bar: Vector, c: float, plane_rad: float) -> float:
@@ -167,9 +188,5 @@ def planar_moment(pressures_bar: Vector, c: float, plane_rad: float) -> float:
     The rigid-link plant bends in one plane; the part of ``b`` across that plane is dropped.
     Negative when the chambers bend the robot the other way.
     """
-    _check_calibration(c)
     p = np.asarray(pressures_bar, dtype=np.float64).reshape(3)
-    p0, p1, p2 = float(p[0]), float(p[1]), float(p[2])
-    bx = c * (-p0 + 0.5 * p1 + 0.5 * p2)
-    by = c * ((_SQRT3 / 2) * p1 - (_SQRT3 / 2) * p2)
-    return bx * math.cos(plane_rad) + by * math.sin(plane_rad)
+    return planar_moment_of(float(p[0]), float(p[1]), float(p[2]), c, plane_rad)

@@ -101,7 +101,7 @@ class Rig(ABC):
         """The newest sample, or ``None`` if none has arrived yet. Never waits."""
 
     @abstractmethod
-    def actuate(self, pressures_bar: Vector) -> Actuation:
+    def actuate(self, pressures_bar: Vector | tuple[float, float, float]) -> Actuation:
         """Queue chamber pressures [bar], shape (3,); returns what was sent. Never waits."""
 
     @abstractmethod
@@ -117,7 +117,9 @@ class Rig(ABC):
         return None
 
 
-def as_triple(values: Vector) -> tuple[float, float, float]:
-    """Three floats from an array of shape (3,)."""
+def as_triple(values: Vector | tuple[float, float, float]) -> tuple[float, float, float]:
+    """Three floats from an array of shape (3,) or a tuple of three."""
+    if type(values) is tuple and len(values) == 3:  # the loop's tick: no numpy
+        return float(values[0]), float(values[1]), float(values[2])
     a = np.asarray(values, dtype=np.float64).reshape(3)
     return float(a[0]), float(a[1]), float(a[2])

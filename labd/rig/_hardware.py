@@ -177,7 +177,7 @@ class HardwareRig(Rig):
             tip_mm=None if pos is None else (float(pos[0]), float(pos[1]), float(pos[2])),
         )
 
-    def actuate(self, pressures_bar: Vector) -> Actuation:
+    def actuate(self, pressures_bar: Vector | tuple[float, float, float]) -> Actuation:
         """Volts by the regulator calibration, sent without waiting for the ack."""
         volts = self.regulators.volts(np.asarray(pressures_bar, dtype=np.float64))
         if self.board is not None:

@@ -243,7 +243,7 @@ class SimRig(Rig):
         """The sample taken at the end of the last ``advance``."""
         return self._sample
 
-    def actuate(self, pressures_bar: Vector) -> Actuation:
+    def actuate(self, pressures_bar: Vector | tuple[float, float, float]) -> Actuation:
         """Set the regulators' targets."""
         a, b, c = as_triple(pressures_bar)
         target = (max(a, 0.0), max(b, 0.0), max(c, 0.0))  # NaN is left for volts to refuse
