@@ -75,6 +75,8 @@ def test_charts_advance_with_telemetry(idle_daemon: Daemon, page: Page) -> None:
         expect(readout).to_have_attribute("title", "\n".join(realtime["problems"]))
     expect(readout).to_contain_text(
         "memory locked" if realtime["memory_locked"] else "memory not locked")
+    # The sim plant's step runs between ticks; its cost is shown apart from the tick's.
+    expect(page.get_by_test_id("timing-readout")).to_contain_text("sim plant's step between ticks")
 
 
 def test_setpoint_asks_token_once_and_theta_follows(idle_daemon: Daemon, page: Page) -> None:
