@@ -9,19 +9,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from labd.control import Controller, ControlOutput
+from labd.control import Controller, ControlOutput, PIDController
 from labd.core import Measurement, Reference
 from labd.model import Chain, Disturbance, Matrix, Vector, mass_matrix, velocity_quadratic
 from labd.plant import Plant, StateRate, StiffRate, kernel, ros2_step
 from labd.scenarios._compiled_loop import KernelProblem, kernel_parameters
+from labd.scenarios._pid_modes import PIDModes, SolverFailure
 
 SolverName = Literal["rodas3", "ros2", "rk23", "radau"]
+Status = Literal["ok", "diverged", "solver_failed"]
 #: The default: labd's compiled, error-controlled Rodas3 (labd.plant.kernel).
 DEFAULT_SOLVER: SolverName = "rodas3"
 #: Longest step the default solver takes [s]; samples in between come from its interpolant.
@@ -47,10 +49,31 @@ class Trajectory:
     rhs_evaluations: int = 0
     #: One-off cost of compiling or loading the compiled solver in this process [s].
     solver_load_s: float = 0.0
-    #: ``"ok"``, or ``"diverged"`` when the state left the physical range (the samples end there).
-    status: str = "ok"
-    diverged_at_s: float | None = None
-    diverged_reason: str = ""
+    #: ``"ok"``; ``"diverged"`` when the state left the physical range; ``"solver_failed"``
+    #: when the solver gave up on a state still in range. The samples end where it stopped.
+    status: Status = "ok"
+    #: Where and why a run that is not ``"ok"`` stopped [s].
+    stopped_at_s: float | None = None
+    stop_reason: str = ""
+
+    @property
+    def diverged_at_s(self) -> float | None:
+        """When the state left the physical range (None unless ``status == "diverged"``)."""
+        return self.stopped_at_s if self.status == "diverged" else None
+
+    @property
+    def diverged_reason(self) -> str:
+        """How the state left the physical range ("" unless ``status == "diverged"``)."""
+        return self.stop_reason if self.status == "diverged" else ""
+
+
+@dataclass(frozen=True)
+class _Stop:
+    """Why a run ended early: ``"diverged"`` or ``"solver_failed"``, when, and the reason."""
+
+    status: Status
+    t: float
+    reason: str
 
 
 @dataclass
@@ -74,9 +97,7 @@ class _Recorder:
         for name, value in out.terms.items():
             self.terms.setdefault(name, []).append(value)
 
-    def finish(
-        self, wall_s: float, rhs_evaluations: int, divergence: tuple[float, str] | None = None
-    ) -> Trajectory:
+    def finish(self, wall_s: float, rhs_evaluations: int, stop: _Stop | None = None) -> Trajectory:
         return Trajectory(
             t=np.array(self.t),
             theta=np.array(self.theta),
@@ -87,9 +108,9 @@ class _Recorder:
             terms={k: np.array(v) for k, v in self.terms.items()},
             solver_wall_s=wall_s,
             rhs_evaluations=rhs_evaluations,
-            status="ok" if divergence is None else "diverged",
-            diverged_at_s=None if divergence is None else divergence[0],
-            diverged_reason="" if divergence is None else divergence[1],
+            status="ok" if stop is None else stop.status,
+            stopped_at_s=None if stop is None else stop.t,
+            stop_reason="" if stop is None else stop.reason,
         )
 
 
@@ -128,6 +149,20 @@ class RangeWatch:
             return (f"theta stayed beyond {self.theta_limit_rad:.4g} rad for {THETA_GRACE_S:g} s "
                     f"(theta = {theta:.3g})")
         return None
+
+
+def _solver_stop(watch: RangeWatch, solver: str, t: float, y: Vector, n: int,
+                 problem: str) -> _Stop:
+    """A solver that gave up at ``(t, y)``: a divergence only if that state is out of range.
+
+    A stiff or chattering loop can make a solver fail on a state that is still physical;
+    calling that "diverged" would blame the robot for the solver.
+    """
+    out_of_range = watch.check(t, y, n)
+    if out_of_range is not None:
+        return _Stop("diverged", t, f"{out_of_range} (and the {solver} solver failed: {problem})")
+    return _Stop("solver_failed", t, f"the {solver} solver failed with the state still in "
+                 f"range: {problem}")
 
 
 def _measure(chain: Chain, q: Vector, p: Vector) -> tuple[Measurement, Vector, Matrix]:
@@ -181,12 +216,12 @@ def simulate(
         else:
             prefix, y_last = _simulate_compiled(
                 problem, controller, y, grid, rtol, atol, theta_limit_rad)
-            if prefix.diverged_reason != _STALLED:
+            if prefix.stop_reason != _STALLED:
                 return prefix
             # Stalled (none of the property tests' cases does; the PID sliding along a limit
             # is a mode of the kernel's own). Radau on the Python law finishes from the last
             # sample, within a budget of its own (a loop too stiff for both, like Kp = 1e12,
-            # diverges).
+            # ends as a solver failure).
             grid, y, solver = grid[prefix.t.size - 1 :], y_last, "radau"
     size = x0.size
     evaluations = 0
@@ -199,11 +234,21 @@ def simulate(
 
     budget = RADAU_FALLBACK_EVALUATIONS if prefix is not None else math.inf
 
-    def closed_loop(t: float, y: Vector) -> StiffRate:
+    def count() -> None:
         nonlocal evaluations
         evaluations += 1
         if evaluations > budget:
             raise RuntimeError(f"more than {RADAU_FALLBACK_EVALUATIONS} right-hand sides")
+
+    # The PID's anti-windup switch in scipy's solvers: in modes with located switches, as the
+    # kernel does (a solver that follows the state's side chatters where the loop slides).
+    modes = None
+    if solver in ("radau", "rk23") and type(controller) is PIDController:
+        modes = PIDModes(plant_chain, disturbance, controller, reference,
+                         "RK23" if solver == "rk23" else "Radau", rtol, atol, count)
+
+    def closed_loop(t: float, y: Vector) -> StiffRate:
+        count()
         q, p, x = y[:n], y[n : 2 * n], y[2 * n :]
         m, qdot, M = _measure(plant_chain, q, p)
         out = controller.output(x, m, reference)
@@ -216,17 +261,20 @@ def simulate(
 
     recorder = _Recorder()
     watch = RangeWatch(theta_limit_rad)
-    divergence: tuple[float, str] | None = None
+    stop: _Stop | None = None
     started = time.perf_counter()
     with np.errstate(all="ignore"):  # divergence is detected from the state, not warned about
         for i, t in enumerate(grid):
             reason = watch.check(t, y, n)
             if reason is not None:
-                divergence = (t, reason)
+                stop = _Stop("diverged", t, reason)
                 break
             q, p, x = y[:n], y[n : 2 * n], y[2 * n :]
             m, _, _ = _measure(plant_chain, q, p)
-            recorder.add(t, m, controller.output(x, m, reference))
+            out = controller.output(x, m, reference)
+            if modes is not None and modes.mode is not None and modes.mode.side != 0:
+                out = replace(out, u=modes.limit(modes.mode.side))  # held there, not rounded
+            recorder.add(t, m, out)
             if i + 1 == len(grid):
                 break
             t_next = grid[i + 1]
@@ -236,14 +284,20 @@ def simulate(
                     h = (t_next - t) / steps
                     for j in range(steps):
                         y = ros2_step(closed_loop, y, t + j * h, h, n)
+                elif modes is not None:
+                    y = modes.advance(y, t, t_next)
                 else:
                     y = _scipy_interval(closed_loop, y, t, t_next, solver, disturbance, rtol, atol)
+            except SolverFailure as exc:
+                stop = _solver_stop(watch, solver, exc.t, exc.y, n, str(exc))
+                break
             except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-                divergence = (t_next, f"the {solver} solver failed: {exc}")
+                # Raised inside a step: the last state known is the interval's start.
+                stop = _solver_stop(watch, solver, t, y, n, str(exc))
                 break
     wall = time.perf_counter() - started
     controller.state = y[2 * n : 2 * n + size].copy()
-    rest = recorder.finish(wall, evaluations, divergence)
+    rest = recorder.finish(wall, evaluations, stop)
     return rest if prefix is None else _joined(prefix, rest)
 
 
@@ -261,19 +315,23 @@ def _joined(head: Trajectory, tail: Trajectory) -> Trajectory:
         solver_wall_s=head.solver_wall_s + tail.solver_wall_s,
         rhs_evaluations=head.rhs_evaluations + tail.rhs_evaluations,
         solver_load_s=head.solver_load_s, status=tail.status,
-        diverged_at_s=tail.diverged_at_s, diverged_reason=tail.diverged_reason,
+        stopped_at_s=tail.stopped_at_s, stop_reason=tail.stop_reason,
     )
 
 
-_STATUS_REASONS = {
-    kernel.STATUS_NOT_FINITE: "the state is no longer finite",
-    kernel.STATUS_JOINT: "a joint passed 2 pi",
-    kernel.STATUS_STEPS: f"the solver needed more than {RODAS3_MAX_STEPS} steps",
-    kernel.STATUS_STEP_SIZE: "the solver's step fell below 1e-13 s",
+#: The kernel's stops: the state out of range, or the solver giving up (at the last sample
+#: the state was in range, so that is no divergence).
+_STATUS_REASONS: dict[int, tuple[Status, str]] = {
+    kernel.STATUS_NOT_FINITE: ("diverged", "the state is no longer finite"),
+    kernel.STATUS_JOINT: ("diverged", "a joint passed 2 pi"),
+    kernel.STATUS_STEPS: ("solver_failed",
+                          f"the rodas3 solver needed more than {RODAS3_MAX_STEPS} steps"),
+    kernel.STATUS_STEP_SIZE: ("solver_failed", "the rodas3 solver's step fell below 1e-13 s "
+                              "with the state still in range"),
 }
 
 
-_STALLED = _STATUS_REASONS[kernel.STATUS_STEPS]
+_STALLED = _STATUS_REASONS[kernel.STATUS_STEPS][1]
 _kernel_loaded = False
 
 
@@ -320,11 +378,11 @@ def _simulate_compiled(
     Y, R = Y[kept], R[kept]
     names = (("proportional", "derivative", "integral") if controller.kind == "pid"
              else ("u_es", "u_di", "u_tilde"))
-    divergence = None
+    stop = None
     if status != kernel.STATUS_OK:
-        reason = _STATUS_REASONS.get(
-            status, f"theta stayed beyond {theta_limit_rad:.4g} rad for {THETA_GRACE_S:g} s")
-        divergence = (float(t_status), reason)
+        kind, reason = _STATUS_REASONS.get(status, (
+            "diverged", f"theta stayed beyond {theta_limit_rad:.4g} rad for {THETA_GRACE_S:g} s"))
+        stop = _Stop(kind, float(t_status), reason)
     if reached >= 0:
         controller.state = Y[-1, 2 * n :].copy()
     y_last = Y[-1].copy() if reached >= 0 else np.asarray(y0, dtype=np.float64)
@@ -339,9 +397,9 @@ def _simulate_compiled(
         solver_wall_s=wall,
         rhs_evaluations=int(evaluations),
         solver_load_s=load_s,
-        status="ok" if divergence is None else "diverged",
-        diverged_at_s=None if divergence is None else divergence[0],
-        diverged_reason="" if divergence is None else divergence[1],
+        status="ok" if stop is None else stop.status,
+        stopped_at_s=None if stop is None else stop.t,
+        stop_reason="" if stop is None else stop.reason,
     ), y_last
 
 
@@ -379,7 +437,8 @@ def _scipy_interval(
         atol=atol,
     )
     if not solution.success:
-        raise RuntimeError(f"{solver} failed: {solution.message}")
+        raise SolverFailure(f"{solver} failed: {solution.message}", float(solution.t[-1]),
+                            solution.y[:, -1].copy())
     return np.asarray(solution.y[:, -1], dtype=np.float64)
 
 
@@ -397,14 +456,14 @@ def _simulate_sampled(
     controller.reset(plant.measurement())
     recorder = _Recorder()
     watch = RangeWatch(theta_limit_rad)
-    divergence: tuple[float, str] | None = None
+    stop: _Stop | None = None
     n = plant_chain.n
     started = time.perf_counter()
     with np.errstate(all="ignore"):
         for _ in range(round(duration_s / period_s) + 1):
             reason = watch.check(plant.t, np.concatenate([plant.q, plant.p]), n)
             if reason is not None:
-                divergence = (plant.t, reason)
+                stop = _Stop("diverged", plant.t, reason)
                 break
             m = plant.measurement()
             try:
@@ -414,6 +473,6 @@ def _simulate_sampled(
                     break
                 plant.step(out.u, period_s)
             except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
-                divergence = (plant.t, f"the sampled loop failed: {exc}")
+                stop = _Stop("diverged", plant.t, f"the sampled loop failed: {exc}")
                 break
-    return recorder.finish(time.perf_counter() - started, plant.rhs_evaluations, divergence)
+    return recorder.finish(time.perf_counter() - started, plant.rhs_evaluations, stop)
