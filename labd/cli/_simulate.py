@@ -57,9 +57,14 @@ def _simulate(args: argparse.Namespace) -> int:
     result = run_scenario(scenario)
     write_outputs(result, args.out)
     summary = result.summary
-    if summary["status"] != "ok":
+    if summary["status"] == "diverged":
         print(f"labd simulate: {args.scenario}: diverged at t = {summary['diverged_at_s']:.4g} s: "
               f"{summary['diverged_reason']} (outputs up to there in {args.out})", file=sys.stderr)
+        return 1
+    if summary["status"] == "solver_failed":
+        print(f"labd simulate: {args.scenario}: the solver gave up at t = "
+              f"{summary['solver_failed_at_s']:.4g} s, not a divergence: "
+              f"{summary['solver_failure']} (outputs up to there in {args.out})", file=sys.stderr)
         return 1
     print(json.dumps({k: summary[k] for k in (
         "overshoot_pct", "settling_time_s", "final_theta_rad", "estimate_final", "solver_wall_s"
@@ -84,6 +89,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     print(format_table(rows))
     for name, note in {r.scenario: r.note for r in rows if r.diverged}.items():
         print(f"{name}: diverged {note}; its claims count as failures")
+    for name, note in {r.scenario: r.note for r in rows if r.solver_failed}.items():
+        print(f"{name}: the solver gave up {note}; its claims count as failures")
     failed = [r for r in rows if not r.agrees]
     print(f"\n{len(rows) - len(failed)} of {len(rows)} reported quantities agree with the paper")
     return 1 if failed else 0

@@ -73,8 +73,11 @@ def summarise(
             error = math.nan
         summary["equilibrium_21_error_rad"] = error
     summary["status"] = trajectory.status
-    if trajectory.status != "ok":
-        summary["diverged_at_s"] = trajectory.diverged_at_s
-        summary["diverged_reason"] = trajectory.diverged_reason
+    if trajectory.status == "diverged":
+        summary["diverged_at_s"] = trajectory.stopped_at_s
+        summary["diverged_reason"] = trajectory.stop_reason
+    elif trajectory.status == "solver_failed":  # the state was in range: no divergence
+        summary["solver_failed_at_s"] = trajectory.stopped_at_s
+        summary["solver_failure"] = trajectory.stop_reason
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
             for k, v in summary.items()}

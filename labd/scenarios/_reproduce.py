@@ -32,6 +32,8 @@ class ReproductionRow:
     agrees: bool
     #: The run left the physical range: none of its claims can hold.
     diverged: bool = False
+    #: The solver gave up on a state still in range: none of its claims was computed.
+    solver_failed: bool = False
     note: str = ""
 
 
@@ -76,15 +78,19 @@ def reproduce(
                 if not isinstance(raw, int | float):
                     raw = math.nan
                 value = float(raw)
-            diverged = result.summary["status"] != "ok"
+            status = result.summary["status"]
             note = ""
-            if diverged:
+            if status == "diverged":
                 note = (f"at t = {result.summary['diverged_at_s']:.4g} s: "
                         f"{result.summary['diverged_reason']}")
+            elif status == "solver_failed":
+                note = (f"at t = {result.summary['solver_failed_at_s']:.4g} s: "
+                        f"{result.summary['solver_failure']}")
             rows.append(ReproductionRow(
                 scenario=name, figure=result.scenario.figure, quantity=claim.quantity,
-                paper=claim.says, labd=value, agrees=claim.holds(value) and not diverged,
-                diverged=diverged, note=note,
+                paper=claim.says, labd=value, agrees=claim.holds(value) and status == "ok",
+                diverged=status == "diverged", solver_failed=status == "solver_failed",
+                note=note,
             ))
     return rows
 
