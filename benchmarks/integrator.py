@@ -11,7 +11,10 @@ Side by side in one run, on the same closed-loop equations (plant (2) with the P
 - ``labd cold``: a fresh process with the compiled code already cached (first use loads it),
   and a fresh process with an empty cache (compiles: what a fresh clone pays once).
 
-Reports medians over the repeats and the ratio labd / lsoda.
+Reports medians over the repeats and the ratio labd / lsoda. Then, with ``--sliding``
+alone or after the above, the README's PID sliding along its input limit (issue 12: 0.4 s,
+0 <= u <= 0.6) by scipy's Radau and RK23 on the Python law, in modes with located
+switches, against the default solver: median wall time, right-hand sides and RMS distance.
 """
 
 from __future__ import annotations
@@ -23,10 +26,21 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 
+import numpy as np
 from _lsoda import pid_theta_lsoda
 
-from labd.scenarios import load_scenario, paper_scenarios_dir, run_scenario
+from labd.control import OutputLimits, PIDController
+from labd.core import Reference
+from labd.model import Chain, Disturbance
+from labd.scenarios import (
+    SolverName,
+    load_scenario,
+    paper_scenarios_dir,
+    run_scenario,
+    simulate,
+)
 
 _COLD = """
 import json, time
@@ -57,13 +71,50 @@ def cold(path: str, cache_dir: str | None) -> dict[str, float]:
     return result
 
 
+def sliding(repeat: int) -> None:
+    """The README's sliding PID (tests/scenarios/test_solver_property.py's case)."""
+    chain = Chain.paper(2, length=0.1, mass=1.5, stiffness=5.0, damping=0.01)
+    disturbance = Disturbance("tip_moment", -0.198, onset_s=0.05)
+    reference = Reference(theta_d=1.05)
+    duration = 0.4
+
+    def run(solver: SolverName) -> tuple[float, int, np.ndarray, str]:
+        pid = PIDController(Kp=0.83, Kv=0.025, Ki=19.34, limits=OutputLimits(0.0, 0.6))
+        started = time.perf_counter()
+        trajectory = simulate(chain, disturbance, pid, reference, duration, solver=solver)
+        wall = time.perf_counter() - started
+        return wall, trajectory.rhs_evaluations, trajectory.theta, trajectory.status
+
+    run("rodas3")  # load the compiled solver first
+    walls: dict[SolverName, list[float]] = {"rodas3": [], "radau": [], "rk23": []}
+    results = {}
+    for _ in range(repeat):  # interleaved, so all see the same machine load
+        for solver, times in walls.items():
+            wall, evaluations, theta, status = run(solver)
+            times.append(wall)
+            results[solver] = (evaluations, theta, status)
+    print(f"sliding PID (README, issue 12): {duration:g} s simulated, whole simulate() call")
+    default_theta = results["rodas3"][1]
+    for solver, times in walls.items():
+        evaluations, theta, status = results[solver]
+        distance = float(np.sqrt(np.mean((theta - default_theta) ** 2)))
+        print(f"{solver:6} median {statistics.median(times):8.4f} s over {repeat} runs, "
+              f"{evaluations} right-hand sides, status {status}, "
+              f"RMS theta - rodas3 {distance:.2g} rad")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--scenario", default="fig2b_pid_ki10")
     parser.add_argument("--no-compile", action="store_true",
                         help="skip the empty-cache run (it compiles for tens of seconds)")
+    parser.add_argument("--sliding", action="store_true",
+                        help="only the sliding PID (scipy's solvers in modes)")
     args = parser.parse_args()
+    if args.sliding:
+        sliding(args.repeat)
+        return
     path = str(paper_scenarios_dir() / f"{args.scenario}.toml")
     scenario = load_scenario(path)
     run_scenario(scenario)  # load the compiled solver once before timing it warm
@@ -93,6 +144,7 @@ def main() -> None:
             fresh = cold(path, empty)
         print(f"labd cold, empty cache: compile {fresh['load_s']:.1f} s, "
               f"solve {fresh['wall_s']:.4f} s, whole process {fresh['process_s']:.1f} s")
+    sliding(args.repeat)
 
 
 if __name__ == "__main__":

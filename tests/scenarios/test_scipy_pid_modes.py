@@ -42,7 +42,7 @@ def test_scipy_finishes_the_readme_sliding_case_and_agrees_with_the_default(solv
     assert rms(scipy.theta, default.theta) < 1e-5
     assert slid(scipy, pid.limits)  # it slides: u held at 0.6 while the integral moves
     assert np.all(scipy.u == 0.6)
-    assert scipy.rhs_evaluations < 8_000  # Radau failed after 45 045 (3 494 now)
+    assert scipy.rhs_evaluations < 8_000  # Radau failed after 45 045 (3 239 now)
 
 
 @settings(max_examples=1, derandomize=True, deadline=None,
@@ -59,11 +59,9 @@ def test_scipy_finishes_the_readme_sliding_case_and_agrees_with_the_default(solv
                   (4e-05, 0.0001808576837209367, 0.014304491511749434), (0.0, 0.00048),
                   0.7662141849472017))  # drawn: reaches the limit where the integral freezes
 def test_radau_agrees_with_the_default_on_pids_pressed_against_a_limit(case) -> None:
-    # The last example was 0.24 rad off (the integral ran on with u past the limit) before
-    # two fixes, either of which repairs it: a switching function a hair below zero where a
-    # segment starts counts as zero (solve_ivp sees only sign changes, so it went unseen),
-    # and the momenta's atol is scaled by the inertia (on the 1.5 g prototype the sliding
-    # rate had no correct digit, and the touch chose the wrong side).
+    # The last example was 0.24 rad off (u = v ran on past the limit) until a switching
+    # function a hair below zero where a segment starts counted as zero: solve_ivp sees only
+    # sign changes, so the mode's end went unseen.
     chain, disturbance, pid, reference = case
     default = simulate(chain, disturbance, pid, reference, DURATION_S)
     radau = simulate(chain, disturbance, pid, reference, DURATION_S, solver="radau")
