@@ -193,7 +193,9 @@ def simulate(
     ``control_rate_hz = None`` integrates the law continuously; a rate samples it with
     zero-order hold (``sample_period_s`` is then the control period). The default solver is
     ``"rodas3"`` with ``rtol``/``atol``; ``max_step_s`` is ROS2's (and the sampled plant's)
-    fixed step. A run that leaves the physical range stops there (``Trajectory.status``).
+    fixed step; ``"radau"`` and ``"rk23"`` are scipy's on the Python law (a PID's
+    anti-windup in modes, as the default solver has it). A run that leaves the physical
+    range, or whose solver gives up, stops there (``Trajectory.status``).
     """
     if control_rate_hz is not None:
         return _simulate_sampled(
