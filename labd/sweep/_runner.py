@@ -293,5 +293,6 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     bar.show(final=True)
     rows = store.write_tables([k.key for k in spec.keys])
     finished = sum(1 for r in rows if r.get("status") in FINISHED)
-    errors = sum(1 for r in rows if r.get("status") == "error")
+    # A solver that gave up on a state in range is no result either (labd simulate exits 1).
+    errors = sum(1 for r in rows if r.get("status") in ("error", "solver_failed"))
     return SweepReport(len(variants), finished, errors, interrupted, rows)

@@ -80,7 +80,9 @@ def _row(variant: Variant, engine: str, status: str, message: str,
 def _status_of(summary: dict[str, Any]) -> tuple[str, str]:
     status = summary.get("status")
     if isinstance(status, str) and status != "ok":
-        return status, str(summary.get("message", summary.get("reason", "")))
+        reason = next((summary[key] for key in ("message", "reason", "diverged_reason",
+                                                "solver_failure") if summary.get(key)), "")
+        return status, str(reason)
     final = summary.get("final_theta_rad")
     if final is None or (isinstance(final, float) and not math.isfinite(final)):
         return "diverged", "the tip rotation is not finite at the end"

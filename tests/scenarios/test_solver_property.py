@@ -4,11 +4,13 @@ Laws, input limits (including the PID's anti-windup switching), disturbances and
 both plants and n = 1..8: the default (compiled Rodas3) must stay within 1e-4 rad RMS of
 scipy's Radau at rtol 1e-9 on the Python laws, and finish whenever the reference does.
 
-A PID sliding along its input limit (the integral's freeze switch chattering: the field on
-each side points into the surface) is a run no tight Radau finishes. Its reference is the
-limit of smoothed switches: the same loop with the freeze spread over a band of ``v`` that
-shrinks, integrated by Radau (``smoothed_switch_pid``); it converges to the discontinuous
-loop's solution, whatever the solver under test does at the switch.
+A PID's anti-windup switch (the integral frozen or not; sliding along an input limit when the
+field on each side points into the surface) is handled in modes by the default solver and by
+labd's Radau alike, so neither is the other's independent check there. A PID's reference is
+the limit of smoothed switches: the same loop with the freeze spread over a band of ``v`` that
+shrinks, written here from ``labd.model`` and integrated by scipy's Radau
+(``smoothed_switch_pid``); it converges to the discontinuous loop's solution, whatever the
+solvers under test do at the switch. Both must agree with it.
 """
 
 import math
@@ -97,11 +99,15 @@ def test_the_default_solver_agrees_with_a_tight_radau_reference(case) -> None:
     tight = simulate(chain, disturbance, controller, reference, DURATION_S,
                      solver="radau", rtol=1e-9, atol=1e-12)
     reference_theta = tight.theta if tight.status == "ok" else None
-    if reference_theta is None and isinstance(controller, PIDController):
-        # Radau stalls on a PID sliding along its limit: the smoothed switches' limit instead.
+    if isinstance(controller, PIDController):
+        # labd's Radau runs the PID in the same modes as the default (written apart, but to
+        # the same rules): the reference is the smoothed switches' limit, which shares
+        # nothing with either, and labd's Radau is checked against it too.
         width = 1e-6 * chain.stiffness / 5.0
-        reference_theta = smoothed_switch_pid(chain, disturbance, controller, reference,
-                                              fast.t, width)
+        smoothed = smoothed_switch_pid(chain, disturbance, controller, reference, fast.t, width)
+        if smoothed is not None and tight.status == "ok":
+            assert float(np.sqrt(np.mean((tight.theta - smoothed) ** 2))) <= 1e-4
+        reference_theta = smoothed if smoothed is not None else reference_theta
     if reference_theta is not None:
         assert fast.status == "ok", fast.diverged_reason
         assert fast.t.size == reference_theta.size

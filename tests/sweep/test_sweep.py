@@ -156,6 +156,27 @@ def test_a_runaway_variant_is_marked_diverged_and_the_sweep_still_succeeds(tmp_p
     assert rows[1]["overshoot_pct"] == ""
 
 
+def test_a_scenario_run_that_diverged_or_whose_solver_gave_up_says_why(tmp_path,
+                                                                        monkeypatch) -> None:
+    # Through labd simulate's own path (--engine scenario): the reason in summary.json
+    # (diverged_reason, solver_failure) reaches the row's message.
+    out = tmp_path / "out"
+    assert main(["sweep", str(FIG2_PID), "--set", "controller.Kp=0.2,-60", "--engine",
+                 "scenario", "--set", "duration_s=1", "--workers", "1",
+                 "--out", str(out)]) == 0
+    rows = read_csv(out / "results.csv")
+    assert [r["status"] for r in rows] == ["ok", "diverged"]
+    assert "2 pi" in rows[1]["message"] or "beyond" in rows[1]["message"], rows[1]["message"]
+    import labd.scenarios._closed_loop as closed_loop
+    monkeypatch.setattr(closed_loop, "RODAS3_MAX_STEPS", 10)  # the default solver gives up
+    monkeypatch.setattr(closed_loop, "RADAU_FALLBACK_EVALUATIONS", 10)  # and its fallback
+    out = tmp_path / "failed"
+    assert main(["sweep", str(FIG2_PID), "--set", "controller.Kp=0.2", "--engine", "scenario",
+                 "--set", "duration_s=1", "--workers", "1", "--out", str(out)]) == 1
+    (row,) = read_csv(out / "results.csv")
+    assert row["status"] == "solver_failed" and row["message"], row
+
+
 # --- local runs, resume, Ctrl-C -----------------------------------------------------------
 
 
