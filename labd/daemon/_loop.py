@@ -482,8 +482,9 @@ class Daemon:
         Between ticks the other processes on the machine evict the CPU's caches, and a tick
         then pays for every line of code and data it touches (on the shared 2-core machine
         0.5 ms instead of 0.1). ``run`` calls this in the slack just before each deadline:
-        the sim rig's plant step on a scratch copy of its state, then the law, the pressure
-        map and the slew limit on the present measurement. Nothing it computes is used: the
+        the sim rig's plant step on a scratch copy of its state (unless ``Rig.prepare``
+        already computed it), then the law, the pressure map and the slew limit on the
+        present measurement. Nothing it computes is used: the
         tick does all of it again itself, and its compute time covers all of that.
         """
         try:
