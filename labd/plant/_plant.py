@@ -26,6 +26,7 @@ def chain_arrays(chain: Chain) -> tuple[Matrix, Vector, Vector]:
     return (np.ascontiguousarray(chain.coupling), np.ascontiguousarray(chain.lengths),
             np.ascontiguousarray(chain.gravity_arm))
 
+
 class LaggedStep(NamedTuple):
     """A step computed ahead (``Plant.step_lagged_ahead``): where it started and ended."""
 

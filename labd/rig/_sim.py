@@ -4,6 +4,8 @@ The regulators are first-order lags on the chamber pressures (the bench's Hoerbi
 regulators take tens of milliseconds); the pressures make the bending moment through (1)
 projected on the plant's bending plane. The plant is planar: the component of the chambers'
 bending vector across that plane is dropped. Noise on theta models the tracker's 0.2 degrees.
+The daemon's loop has the plant's step until the next tick computed between ticks
+(``prepare``), as the bench's robot moves by itself; the tick then only adopts it.
 """
 
 from __future__ import annotations
