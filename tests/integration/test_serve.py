@@ -231,6 +231,11 @@ def test_serve_drives_the_devices_of_a_separate_labd_emulate(tmp_path) -> None:
             profile = (REPOSITORY_PROFILES_DIR / "emulated.toml").read_text()
             profile = profile.replace("[board]", f'[board]\nurl = "{ports["board"]}"', 1)
             profile = profile.replace("[tracker]", f'[tracker]\nurl = "{ports["tracker"]}"', 1)
+            # This test is about the wiring between two processes: a stall of the emulator's
+            # unprioritised process on the shared machine (three acks missed in 125 ms: once
+            # in a CI run) must not fault the board here; board silence has its own tests.
+            assert "missed_acks_fault = 3" in profile
+            profile = profile.replace("missed_acks_fault = 3", "missed_acks_fault = 12", 1)
             (tmp_path / "external.toml").write_text(profile)
             with Served(tmp_path, profile=str(tmp_path / "external.toml")) as daemon:
                 daemon.http.put("/api/setpoint", json={"theta_rad": math.pi / 8})
