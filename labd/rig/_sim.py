@@ -142,18 +142,15 @@ class SimRig(Rig):
             self._last_s = now_s
             self._measure(now_s)
             return
-        m0, m1, m2 = self._moment_per_bar
-        p0, p1, p2 = self._pressures
-        g0, g1, g2 = self._goal
+        u_now, u_goal = self._moments()
         try:
             if self.lag_s > 0:
                 # (1) is linear in the pressures, so the moment relaxes with their lag.
-                self.plant.step_lagged(m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2,
-                                       self.lag_s, span)
+                self.plant.step_lagged(u_now, u_goal, self.lag_s, span)
                 self._pressures = self._lagged_pressures(span)
             else:
                 self._pressures = self._goal
-                self.plant.step(m0 * g0 + m1 * g1 + m2 * g2, span)
+                self.plant.step(u_goal, span)
             # The kernel refuses non-finite states and joints past _MAX_JOINT_RAD.
             diverged = False
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
@@ -166,6 +163,13 @@ class SimRig(Rig):
             self.plant = _plant(self.plant.chain, self.plant.disturbance)
         self._last_s = now_s
         self._measure(now_s)
+
+    def _moments(self) -> tuple[float, float]:
+        """The planar moment of the chambers' present pressures and of their targets [N m]."""
+        m0, m1, m2 = self._moment_per_bar
+        p0, p1, p2 = self._pressures
+        g0, g1, g2 = self._goal
+        return m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2
 
     def _lagged_pressures(self, span: float) -> tuple[float, float, float]:
         p0, p1, p2 = self._pressures
@@ -186,12 +190,8 @@ class SimRig(Rig):
         span = min(until_s - self._last_s, _MAX_CATCH_UP_S)
         if span <= 0 or self.lag_s <= 0:
             return False
-        m0, m1, m2 = self._moment_per_bar
-        p0, p1, p2 = self._pressures
-        g0, g1, g2 = self._goal
         try:
-            step = self.plant.step_lagged_ahead(
-                m0 * p0 + m1 * p1 + m2 * p2, m0 * g0 + m1 * g1 + m2 * g2, self.lag_s, span)
+            step = self.plant.step_lagged_ahead(*self._moments(), self.lag_s, span)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             return True  # the tick's own step meets the divergence and reports it
         self._ahead = _Ahead(until_s, step, self._lagged_pressures(span))
@@ -205,13 +205,9 @@ class SimRig(Rig):
         span = min(now_s - self._last_s, _MAX_CATCH_UP_S)
         if span <= 0 or self.lag_s <= 0:
             return
-        m0, m1, m2 = self._moment_per_bar
-        p0, p1, p2 = self._pressures
-        g0, g1, g2 = self._goal
         if self._ahead is None or self._ahead.until_s != now_s:
-            self.plant.rehearse_lagged(m0 * p0 + m1 * p1 + m2 * p2,
-                                       m0 * g0 + m1 * g1 + m2 * g2, self.lag_s, span)
-        self.regulators.volts_of(g0, g1, g2)  # what actuate computes
+            self.plant.rehearse_lagged(*self._moments(), self.lag_s, span)
+        self.regulators.volts_of(*self._goal)  # what actuate computes
 
     def _measure(self, now_s: float) -> None:
         noise = 0.0
