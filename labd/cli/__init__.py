@@ -7,7 +7,6 @@ import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
 
-from labd import __version__
 from labd.cli import (
     _emulate,
     _export,
@@ -20,6 +19,7 @@ from labd.cli import (
     _simulate,
     _sweep,
 )
+from labd.core import version_line
 
 _COMMANDS: tuple[ModuleType, ...] = (
     _serve, _simulate, _emulate, _probe_tracker, _probe_board, _plot, _sweep,
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="labd", description="Lab-control daemon for pneumatic soft continuum manipulators."
     )
-    parser.add_argument("--version", action="version", version=f"labd {__version__}")
+    parser.add_argument("--version", action="version", version=version_line())
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _COMMANDS:
         module.register(subparsers)

@@ -1,5 +1,6 @@
 """Value types and the error tree shared by every layer."""
 
+from labd.core._build import build_commit, build_info, version_line
 from labd.core._errors import (
     ConfigError,
     LabdError,
@@ -30,6 +31,8 @@ __all__ = [
     "Reference",
     "ScenarioError",
     "WakeupLatency",
+    "build_commit",
+    "build_info",
     "host_of",
     "is_loopback",
     "lock_memory",
@@ -38,4 +41,5 @@ __all__ = [
     "same_origin_refusal",
     "shipped_data_dir",
     "unlock_memory",
+    "version_line",
 ]

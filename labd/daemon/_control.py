@@ -29,6 +29,7 @@ from labd import __version__
 from labd.core import (
     LOOP_PRIORITY,
     WakeupLatency,
+    build_commit,
     lock_memory,
     normal_thread_priority,
     raise_thread_priority,
@@ -442,6 +443,7 @@ class ControlService:
         metadata = {
             "profile": daemon.profile.name, "tier": daemon.profile.tier,
             "simulated": daemon.rig.simulated, "labd_version": __version__,
+            "labd_commit": build_commit(),
             "controller": {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
                            "settings": daemon.controller.settings()},
             "setpoint": {"theta_rad": daemon.setpoint.theta_rad,
@@ -520,6 +522,7 @@ class ControlService:
             "control": {"pid": os.getpid(), "api_links_lost": self._lost_subscribers,
                         "estop_door": self.estop_door.stats() if self.estop_door else None},
             "version": __version__,
+            "commit": build_commit(),
         })
         # Recorder health, saturation, the safety envelope, setpoint warnings (web/js/safety.js).
         status["recorder"] = finite_json(recorder.health()) if recorder is not None else None

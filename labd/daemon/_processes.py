@@ -300,7 +300,8 @@ class _Child:
             reason = (message.get("error")
                       or f"the {self.role} process ended ({describe_exit(code)})")
             raise ChildFailed(reason)
-        self.info = message["ready"]
+        ready: dict[str, Any] = message["ready"]
+        self.info = ready
         self._forward = asyncio.create_task(self._drain_stdout())
         return self.info
 

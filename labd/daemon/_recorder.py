@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from labd import __version__
-from labd.core import LabdError
+from labd.core import LabdError, build_commit
 from labd.daemon._lock import DataDirLock
 from labd.daemon._run_index import append_to_index, entry_of, reconcile_index
 from labd.daemon._snapshot import Snapshot
@@ -204,7 +204,8 @@ class RunRecorder:
         ``metadata`` is what the daemon knows (``profile``, ``controller``, ``gains``,
         ``simulated``, ...); ``note`` and ``user_metadata`` are the user's, kept apart under
         ``note`` and ``user`` so they can never overwrite the daemon's (given, they replace
-        those keys of ``metadata``). ``id``, ``labd_version`` and ``started_at`` are set here.
+        those keys of ``metadata``). ``id``, ``labd_version``, ``labd_commit`` and
+        ``started_at`` are set here.
         Raises :class:`RecordingError` while a run is being recorded, ``ValueError`` if the
         metadata is not JSON (NaN included).
         """
@@ -213,7 +214,8 @@ class RunRecorder:
                 raise RecordingError(f"run {self._writer.run_id} is being recorded; stop it first")
             now = self._wall_clock()
             content: dict[str, Any] = dict(metadata or {})
-            content.update(labd_version=__version__, started_at=now.isoformat())
+            content.update(labd_version=__version__, labd_commit=build_commit(),
+                           started_at=now.isoformat())
             if note is not None or "note" not in content:
                 content["note"] = note
             if user_metadata is not None or "user" not in content:

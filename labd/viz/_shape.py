@@ -206,7 +206,8 @@ def plane_quat(phi: float) -> Vector:
 def in_plane_mm(points_m: Matrix) -> Matrix:
     """Model points ``(x, y)`` [m], shape (N, 2), as local ``(x, 0, y)`` [mm], shape (N, 3)."""
     points = np.asarray(points_m, dtype=np.float64)
-    return MM_PER_M * np.stack([points[:, 0], np.zeros(len(points)), points[:, 1]], axis=1)
+    local: Matrix = np.stack([points[:, 0], np.zeros(len(points)), points[:, 1]], axis=1)
+    return MM_PER_M * local
 
 
 def chain_points_mm(chain: Chain, q: Vector) -> Matrix:
