@@ -1,5 +1,6 @@
 # Headless labd on the simulated plant. The install is the README's set-up (scripts/setup,
-# which scripts/serve runs), so the image and a fresh clone set up the same way; the image
+# which scripts/serve runs): the locked requirements/headless.txt, with its hashes, and labd on
+# top with --no-deps, so the image and a fresh clone install the same packages; the image
 # leaves out the 3D view's viser (it runs --no-viz) and the test tools. .dockerignore keeps
 # the host's .venv and data/ out of the context. tests/packaging/test_docker.py replays this
 # file's steps; scripts/build-image builds it for real with podman on a Debian base made
@@ -13,6 +14,10 @@ COPY . .
 ARG PIP_CERT
 # pip's cache goes to a build cache mount (BuildKit keeps it for the next build), not the image.
 RUN --mount=type=cache,target=/root/.cache/pip ./scripts/setup
+# The context has no .git: the commit the image was built from comes as an argument
+# (scripts/build-image passes it), so that status and run records name the build.
+ARG LABD_COMMIT=unknown
+ENV LABD_COMMIT=${LABD_COMMIT}
 ENV LABD_DATA_DIR=/var/lib/labd
 # Run records outlive the container: docker run -v labd-data:/var/lib/labd ...
 VOLUME /var/lib/labd

@@ -21,8 +21,10 @@ from pathlib import Path
 import httpx
 import pytest
 from conftest import ROOT, checkout_files, copy_checkout
+from packaging.utils import canonicalize_name
+from test_locks import applicable
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(600)
 
 
 def instructions(dockerfile: str) -> list[tuple[str, str]]:
@@ -100,7 +102,8 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
     workdir = tmp_path / "image"
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("LABD_", "VIRTUAL_ENV")) and k != "PYTHONPATH"}
-    for kind, argument in steps:
+    build_args: dict[str, str] = {}  # ARGs after FROM, at their defaults (none given)
+    for kind, argument in steps[first + 1:]:
         if kind == "WORKDIR":
             workdir = tmp_path / "image" / argument.lstrip("/")
             workdir.mkdir(parents=True, exist_ok=True)
@@ -115,12 +118,16 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
                 option, _, argument = argument.partition(" ")
                 assert "type=cache" in option, f"RUN {option}: only cache mounts are replayed"
                 argument = argument.lstrip()
+            # A fresh install with the kernels' compilation: ~2 min on a quiet 2-core machine.
             done = subprocess.run(["/bin/sh", "-c", argument], cwd=workdir, env=env,
-                                  capture_output=True, text=True, timeout=240)
+                                  capture_output=True, text=True, timeout=480)
             assert done.returncode == 0, f"RUN {argument}:\n{done.stdout}\n{done.stderr}"
+        elif kind == "ARG":
+            name, _, value = argument.partition("=")
+            build_args[name] = value
         elif kind == "ENV":
             name, _, value = argument.partition("=")
-            env[name] = value
+            env[name] = re.sub(r"\$\{(\w+)\}", lambda m: build_args.get(m.group(1), ""), value)
         elif kind == "VOLUME":
             volumes = json.loads(argument) if argument.startswith("[") else shlex.split(argument)
     assert env.get("LABD_DATA_DIR") in volumes, "run records must live in a VOLUME"
@@ -153,11 +160,19 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
                              headers={"Authorization": "Bearer docker-token"}, timeout=5.0)
         assert started.status_code == 201, started.text
         assert (data_dir / "runs" / started.json()["id"]).is_dir()
-        assert httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5).json()["viz_url"] \
-            is None
+        status = httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5).json()
+        assert status["viz_url"] is None
+        assert status["commit"] == "unknown"  # no .git in the context, no LABD_COMMIT given
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+    # The image's venv holds the headless lock and nothing else.
+    frozen = subprocess.run([str(workdir / ".venv/bin/python"), "-m", "pip", "freeze", "--all"],
+                            capture_output=True, text=True, check=True).stdout.splitlines()
+    installed = {(canonicalize_name(name), version) for name, _, version in
+                 (line.partition("==") for line in frozen if "==" in line)
+                 if canonicalize_name(name) not in ("pip", "labd")}
+    assert installed == {(name, pin.version) for name, pin in applicable("headless").items()}
     # The image's venv has no viser: the 3D view is the optional extra.
     probe = subprocess.run([str(workdir / ".venv/bin/python"), "-c", """
 from labd.model import Chain

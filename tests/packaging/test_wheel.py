@@ -75,7 +75,9 @@ from labd.core import shipped_data_dir
 from labd.profiles import available_profiles, load_profile
 from labd.scenarios import load_scenario, paper_scenarios_dir
 from labd.experiments import experiments_dir, load_experiment
+from labd.core import build_info
 print(json.dumps({
+    "build": build_info(),
     "labd": labd.__file__,
     "web": sorted(p.name for p in shipped_data_dir("web").iterdir()),
     "profiles": available_profiles(),
@@ -90,6 +92,8 @@ print(json.dumps({
     assert result.returncode == 0, result.stderr
     found = json.loads(result.stdout)
     assert Path(found["labd"]).is_relative_to(installed.parent)
+    # Outside a checkout, and with no LABD_COMMIT given, the commit is not guessed.
+    assert found["build"] == {"version": "0.1.0", "commit": "unknown"}
     assert not Path(found["labd"]).is_relative_to(ROOT)
     assert {"index.html", "style.css", "js"} <= set(found["web"])
     assert {"sim", "emulated", "garriga2018"} <= set(found["profiles"])
