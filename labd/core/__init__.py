@@ -18,10 +18,13 @@ from labd.core._realtime import (
     unlock_memory,
 )
 from labd.core._resources import SHIPPED_DATA, shipped_data_dir
+from labd.core._toml import MAX_TOML_KEY_CHARS, MAX_TOML_NESTING, TomlBoundsError, loads_bounded
 from labd.core._types import Measurement, Reference
 
 __all__ = [
     "LOOP_PRIORITY",
+    "MAX_TOML_KEY_CHARS",
+    "MAX_TOML_NESTING",
     "SHIPPED_DATA",
     "ConfigError",
     "LabdError",
@@ -30,11 +33,13 @@ __all__ = [
     "ProfileError",
     "Reference",
     "ScenarioError",
+    "TomlBoundsError",
     "WakeupLatency",
     "build_commit",
     "build_info",
     "host_of",
     "is_loopback",
+    "loads_bounded",
     "lock_memory",
     "normal_thread_priority",
     "raise_thread_priority",

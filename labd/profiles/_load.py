@@ -10,7 +10,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from labd.core import ProfileError, shipped_data_dir
+from labd.core import ProfileError, TomlBoundsError, loads_bounded, shipped_data_dir
 from labd.profiles._schema import KeyedProblem, Profile
 
 #: The repository's profiles; ``LABD_PROFILES_DIR`` and ``./hardware_profiles`` come first.
@@ -61,7 +61,9 @@ def load_profile(name_or_path: str | Path, search_dirs: Sequence[Path] | None = 
     """
     path = resolve_profile(name_or_path, search_dirs)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = loads_bounded(path.read_text(encoding="utf-8"))
+    except TomlBoundsError as exc:
+        raise ProfileError(path, "", f"refused before parsing: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(path, "", f"not valid TOML: {exc}") from exc
     except (OSError, UnicodeDecodeError) as exc:

@@ -21,7 +21,7 @@ from labd.control import (
     OutputLimits,
     PIDController,
 )
-from labd.core import Reference, ScenarioError
+from labd.core import Reference, ScenarioError, TomlBoundsError, loads_bounded
 from labd.model import Chain, Disturbance
 from labd.scenarios._metrics import SUMMARY_QUANTITIES
 
@@ -233,10 +233,13 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; ``ScenarioError`` names file and key."""
     path = Path(path)
     try:
-        with path.open("rb") as handle:
-            raw: dict[str, Any] = tomllib.load(handle)
+        raw: dict[str, Any] = loads_bounded(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise ScenarioError(path, "", "no such file") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(path, "", f"cannot read: {exc}") from exc
+    except TomlBoundsError as exc:
+        raise ScenarioError(path, "", f"refused before parsing: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(path, "", f"not valid TOML: {exc}") from exc
     return validate_scenario(raw, path)
