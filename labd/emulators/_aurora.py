@@ -127,9 +127,18 @@ class AuroraEmulatorConfig:
 
     ``first_frames_missing`` / ``first_frames_out_of_volume``: frames after each TSTART in
     which the sensor reads MISSING, then out of volume, while the field settles.
-    ``unprogrammed_tool``: a second tool (handle 0x0B) without a programmed SROM is plugged
-    in; its PINIT fails with ``ERROR13``. ``reset_noise``: bytes the host receives just
-    before ``RESET`` (a break often leaves a NUL in the host's UART).
+    ``unprogrammed_tool``: a second tool (handle 0x0B, port 2) without a programmed SROM is
+    plugged in; its PINIT fails with ``ERROR13`` until a tool definition is written to its
+    handle with PVWR (PHINF option 0020 gives each handle's port). ``reset_noise``: bytes
+    the host receives just before ``RESET`` (a break often leaves a NUL in the host's UART).
+    ``settle_after_reset_s``: after sending ``RESET`` the unit drops what it receives for this
+    long [s], not scaled by ``time_scale``: a host that sends INIT at once loses it (ndicapi
+    waits 100 ms after ``RESET``; how long a unit really needs is not documented).
+
+    COMM refuses (``ERROR06``) the speeds this unit cannot run: 921600 (code 6) unless
+    ``usb`` (the host is on the unit's USB port, not its RS-232 one) and the firmware revision
+    (the last three digits of ``freeze_tag``) is 009 or later; 230400 (code A) before 009;
+    ndicapi's code 7 (1228739), which the Aurora's Guide does not list.
     """
 
     handle: int = 0x0A
@@ -151,9 +160,12 @@ class AuroraEmulatorConfig:
     first_frames_out_of_volume: int = 0
     unprogrammed_tool: bool = False
     reset_noise: bytes = b""
+    settle_after_reset_s: float = 0.05
+    usb: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("time_scale", "init_s", "pinit_s", "tstart_s", "reset_s"):
+        for name in ("time_scale", "init_s", "pinit_s", "tstart_s", "reset_s",
+                     "settle_after_reset_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -167,10 +179,12 @@ class _Mode(Enum):
 @dataclass
 class _Handle:
     number: int
+    port: int
     has_srom: bool = True
     allocated: bool = False
     flags: HandleFlags = field(default_factory=lambda: HandleFlags(0))
     ever_enabled: bool = False
+    virtual_srom: bytearray = field(default_factory=bytearray)
 
 
 @dataclass
@@ -184,6 +198,7 @@ class DeviceCounters:
     resets: int = 0
     garbled_in: int = 0
     garbled_out: int = 0
+    dropped_while_settling: int = 0
 
 
 #: COMM baud codes and the speeds they select (Guide p.16-17; 7 is ndicapi's 1228739).
@@ -223,8 +238,10 @@ class AuroraDevice:
     unplugged and reports DISABLED), ``sensor_srom_programmed`` (False: the sensor's tool,
     when next initialised, has no SROM: ``ERROR13``), ``responsive`` (False: a hung device
     that reads commands and never answers; a break still resets it) and ``warn_on`` (command
-    name to a warning code the unit answers ``WARNINGxx`` with instead of ``OKAY``) and
-    ``prefix_reply`` (command name to bytes sent just before its reply: a late line).
+    name to a warning code the unit answers ``WARNINGxx`` with instead of ``OKAY``),
+    ``prefix_reply`` (command name to bytes sent just before its reply: a late line) and
+    ``extra_bx_blocks`` (raw handle blocks, ``handle, status, payload``, sent first in every
+    BX reply: a block of a status labd does not know).
     """
 
     def __init__(
@@ -246,6 +263,7 @@ class AuroraDevice:
         self.responsive = True
         self.warn_on: dict[str, int] = {}
         self.prefix_reply: dict[str, bytes] = {}
+        self.extra_bx_blocks: list[bytes] = []
         self.host_baud: int | None = None
         self._garble_bx_starts = 0
         self._bx_rest_after_s = 0.0
@@ -255,6 +273,7 @@ class AuroraDevice:
         self._outbox: list[_Reply] = []
         self._busy_until = -math.inf
         self._deaf_until = -math.inf
+        self._settle_until = -math.inf
         self._clear_state()
 
     # -- state ---------------------------------------------------------------------------------
@@ -264,9 +283,10 @@ class AuroraDevice:
         self._mode = _Mode.SETUP
         self._initialised = False
         self.baud = 9600
-        self._handles = [_Handle(self.config.handle)]
+        self.handshake = False
+        self._handles = [_Handle(self.config.handle, port=1)]
         if self.config.unprogrammed_tool:
-            self._handles.append(_Handle(self.config.handle + 1, has_srom=False))
+            self._handles.append(_Handle(self.config.handle + 1, port=2, has_srom=False))
         self._epoch_s = self._clock()
         self._frame_offset = 0
         self._tracking_since_tick = 0
@@ -291,7 +311,13 @@ class AuroraDevice:
         done = now + self._scaled(self.config.reset_s)
         self._deaf_until = self._busy_until = done
         self.responsive = True  # every processor restarts, a hung one too
-        self._outbox.append(_Reply(done, self.config.reset_noise + encode_reply("RESET")))
+
+        def settle() -> None:
+            self._settle_until = self._latency_clock() + self.config.settle_after_reset_s
+
+        self._outbox.append(
+            _Reply(done, self.config.reset_noise + encode_reply("RESET"), settle)
+        )
 
     @property
     def baud_code(self) -> str:
@@ -305,8 +331,9 @@ class AuroraDevice:
 
     @property
     def resetting(self) -> bool:
-        """True from a break or power-on until ``RESET`` is sent."""
-        return self._latency_clock() < self._deaf_until
+        """True from a break or power-on until the unit listens again (``RESET`` + settling)."""
+        now = self._latency_clock()
+        return now < self._deaf_until or now < self._settle_until
 
     def corrupt_replies(self, count: int = 1) -> None:
         """Flip one bit in each of the next ``count`` replies, as line noise would."""
@@ -341,7 +368,9 @@ class AuroraDevice:
     def receive(self, data: bytes) -> bytes:
         """Take bytes from the host; return what is due now (replies to quick commands)."""
         now = self._latency_clock()
-        if now >= self._deaf_until:
+        if now < self._settle_until:
+            self.counters.dropped_while_settling += len(data)
+        elif now >= self._deaf_until:
             if self.host_baud is not None and self.host_baud != self.baud:
                 self.counters.garbled_in += len(data)
                 data = garble(data)  # sent at another speed: noise, never a CR
@@ -435,12 +464,25 @@ class AuroraDevice:
             return encode_error_reply(0x07)
         if params[0] not in BAUD_OF_CODE or any(c not in "012" for c in params[1:]):
             return encode_error_reply(0x23)
+        if not self._can_run(params[0]):
+            return encode_error_reply(0x06)
         baud = BAUD_OF_CODE[params[0]]
+        handshake = params[4] == "1"
 
         def switch() -> None:
             self.baud = baud
+            self.handshake = handshake
 
         return encode_reply("OKAY"), 0.0, switch  # OKAY at the old speed, then the switch
+
+    def _can_run(self, code: str) -> bool:
+        revision = self.config.freeze_tag[-3:]
+        recent = revision.isdigit() and int(revision) >= 9
+        if code == "6":
+            return self.config.usb and recent
+        if code == "A":
+            return recent
+        return code != "7"
 
     def _apirev(self, command: Command) -> bytes:
         return encode_reply(self.config.api_revision)
@@ -526,13 +568,48 @@ class AuroraDevice:
             return encode_error_reply(0x0D)
         if handle.flags & HandleFlags.INITIALISED:
             return encode_reply("OKAY")  # already read: scikit-surgerynditracker asks twice
-        programmed = handle.has_srom and (
+        programmed = any(handle.virtual_srom) or (handle.has_srom and (
             handle is not self._handles[0] or self.sensor_srom_programmed
-        )
+        ))
         if not programmed:
             return encode_error_reply(0x13), self.config.pinit_s, None
         handle.flags |= HandleFlags.INITIALISED
         return encode_reply("OKAY"), self.config.pinit_s, None
+
+    def _phinf(self, command: Command) -> bytes:
+        if refused := self._setup_only():
+            return refused
+        handle = self._parse_handle(command.params)
+        if isinstance(handle, bytes):
+            return handle
+        if command.params[2:].strip() != "0020":
+            return encode_error_reply(0x23)  # only the port location is emulated
+        if not handle.flags & HandleFlags.OCCUPIED:
+            return encode_reply("UNOCCUPIED")
+        # device number, system 1 (Aurora), 0 (wired), port (1-based), channel 00
+        return encode_reply(f"{0:08d}10{handle.port:02d}00")
+
+    def _pvwr(self, command: Command) -> bytes:
+        if refused := self._setup_only():
+            return refused
+        handle = self._parse_handle(command.params)
+        if isinstance(handle, bytes):
+            return handle
+        try:
+            address = int(command.params[2:6], 16)
+            data = bytes.fromhex(command.params[6:])
+        except ValueError:
+            return encode_error_reply(0x23)
+        if len(command.params) != 6 + 128 or address % 64 or address > 0x07C0:
+            return encode_error_reply(0x23)
+        srom = handle.virtual_srom
+        srom.extend(bytes(max(0, address + 64 - len(srom))))
+        srom[address:address + 64] = data
+        return encode_reply("OKAY")
+
+    def tool_definition(self, port: int) -> bytes:
+        """What PVWR wrote to the handle of ``port`` (empty if nothing)."""
+        return next((bytes(h.virtual_srom) for h in self._handles if h.port == port), b"")
 
     def _pena(self, command: Command) -> bytes:
         if refused := self._setup_only():
@@ -564,7 +641,7 @@ class AuroraDevice:
         if isinstance(handle, bytes):
             return handle
         index = self._handles.index(handle)
-        self._handles[index] = _Handle(handle.number, has_srom=handle.has_srom)
+        self._handles[index] = _Handle(handle.number, handle.port, has_srom=handle.has_srom)
         return encode_reply("OKAY")
 
     def _tstart(self, command: Command) -> _Answer | bytes:
@@ -595,7 +672,8 @@ class AuroraDevice:
     def _bx(self, command: Command) -> bytes | _Answer:
         if not self.config.supports_bx:
             return encode_error_reply(0x01)
-        reply = self._tracking_reply(command, encode_bx_reply)
+        blocks = tuple(self.extra_bx_blocks)
+        reply = self._tracking_reply(command, lambda frame: encode_bx_reply(frame, blocks))
         if self._garble_bx_starts <= 0 or not reply.startswith(BX_START):
             return reply
         self._garble_bx_starts -= 1
@@ -744,6 +822,8 @@ class AuroraDevice:
         "GET": _get,
         "PHSR": _phsr,
         "PINIT": _pinit,
+        "PHINF": _phinf,
+        "PVWR": _pvwr,
         "PENA": _pena,
         "PDIS": _pdis,
         "PHF": _phf,
@@ -949,6 +1029,16 @@ class AuroraEmulator:
         except termios.error:
             return None
         return _BAUD_OF_TERMIOS.get(speed)
+
+    @property
+    def host_handshake(self) -> bool | None:
+        """Whether the host set RTS/CTS handshaking on its end of the pty (None: unplugged)."""
+        if self._slave is None:
+            return None
+        try:
+            return bool(termios.tcgetattr(self._slave)[2] & termios.CRTSCTS)
+        except termios.error:
+            return None
 
     def _run_requests(self) -> None:
         with self._requests_lock:

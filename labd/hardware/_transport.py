@@ -155,6 +155,17 @@ class SerialTransport:
             raise self._fail(exc) from exc
         self._settings["baudrate"] = baudrate
 
+    async def set_rtscts(self, enabled: bool) -> None:
+        """Switch RTS/CTS hardware handshaking on or off."""
+        port = self._checked_port()
+        if bool(self._settings.get("rtscts")) == enabled:
+            return
+        try:
+            await asyncio.to_thread(setattr, port, "rtscts", enabled)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise self._fail(exc) from exc
+        self._settings["rtscts"] = enabled
+
     async def send_break(self, duration_s: float = 0.25) -> None:
         """Hold the line in the break condition (resets an NDI device; invisible on a pty)."""
         port = self._checked_port()

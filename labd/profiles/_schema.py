@@ -159,8 +159,38 @@ class BoardProfile(SerialPortProfile):
         return self
 
 
+class ToolDefinitionProfile(ConfinedModel):
+    """A tool definition file (``.rom``) for a sensor whose SROM is not programmed.
+
+    ``port``: the tracker's tool port (1-based, as printed on the unit) the sensor is
+    plugged into; ``rom``: the file, relative to the profile's folder (or absolute).
+    """
+
+    port: Annotated[int, Field(ge=1, le=99)]
+    rom: Annotated[str, Field(min_length=1)]
+
+
 class TrackerProfile(SerialPortProfile):
-    """The NDI Aurora link; ``baud`` is the rate the driver raises the link to with COMM."""
+    """The NDI Aurora link.
+
+    ``baud``: the rate the driver raises the link to with COMM (a refused one falls back to
+    the next slower). ``hardware_handshake``: RTS/CTS on the link (NDI advises it at high
+    speeds; the cable must carry the lines). ``tool_definitions``: ``.rom`` files written
+    to the unit (PVWR) for ports whose sensor has no programmed SROM, which the unit
+    otherwise refuses to initialise (``ERROR13``).
+    """
+
+    hardware_handshake: bool = False
+    tool_definitions: tuple[ToolDefinitionProfile, ...] = ()
+
+    @model_validator(mode="after")
+    def _one_definition_per_port(self) -> Self:
+        ports = [definition.port for definition in self.tool_definitions]
+        for index, port in enumerate(ports):
+            if port in ports[:index]:
+                raise KeyedProblem(f"tool_definitions.{index}.port",
+                                   f"tool_definitions name port {port} twice")
+        return self
 
 
 class DisturbanceProfile(ConfinedModel):

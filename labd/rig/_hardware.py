@@ -97,9 +97,10 @@ class HardwareRig(Rig):
             ports = await self.bench.start()
             tracker_url, board_url = ports.tracker, ports.board
         assert tracker_url is not None and board_url is not None
+        settings = AuroraSettings.from_profile(tracker_profile, self.profile.source)
         self.board = await BoardDriver.open_profile(board_profile, url=board_url)
         transport = await open_transport(tracker_url)
-        self.tracker = AuroraDriver(transport, AuroraSettings(baudrate=tracker_profile.baud))
+        self.tracker = AuroraDriver(transport, settings)
         await self.tracker.start()
         # The first frames may be MISSING or out of volume: register on a good one only.
         self._activity = "waiting for a valid, in-volume tracker frame to register the base"

@@ -484,7 +484,11 @@ def test_a_break_resets_the_unit_after_its_reset_time(clock: FakeClock) -> None:
     assert device.poll() == b""
     latency.advance(0.1)  # reset_s = 3 s
     assert device.poll() == b"RESETBE6F\r"
-    assert not device.resetting and device.counters.resets == 1
+    assert device.resetting and device.counters.resets == 1  # settling
+    assert device.receive(b"INIT:E3A5\r") == b""  # too soon after RESET: dropped
+    assert device.counters.dropped_while_settling == len(b"INIT:E3A5\r")
+    latency.advance(config.settle_after_reset_s)
+    assert not device.resetting
     assert device.receive(b"INIT:E3A5\r") == b"OKAYA896\r"  # the INIT sent while deaf is lost
     assert decode_reply(device.receive(b"PHSR:0020FF\r")) == "010A001"  # handles re-read
     assert device.receive(b"PINIT:0a0DEA\r") == b"OKAYA896\r"

@@ -144,9 +144,9 @@ async def test_a_reset_being_waited_out_shows_in_the_status(
     device.config = replace(device.config, reset_s=40.0)  # 2 s at the bench's time scale
     assert (await lab.status())["activity"] is None
     emulator.unplug()
-    device.baud = 38400  # meanwhile another tool left the unit at a speed labd never tries
+    device.baud = 14400  # meanwhile another tool left the unit at a speed labd never tries
     emulator.replug()
-    # The driver finds no answer at 115200 or 9600, sends a break and waits out the reset.
+    # The driver finds no answer at any speed it probes, sends a break and waits out the reset.
     message = "resetting the tracker, up to 12 s"
     await lab.wait(lambda s: s["activity"] == message, 5, "the reset in the status")
     assert lab.daemon.rig.activity() == message

@@ -23,6 +23,7 @@ from labd.hardware.aurora import (
     PortStatus,
     SystemStatus,
     TrackingReply,
+    UnknownBlock,
     crc16,
     decode_bx_header,
     decode_bx_reply,
@@ -177,6 +178,43 @@ def test_bx_disabled_block_is_two_bytes() -> None:
     assert reply.system_status == SystemStatus.PORT_UNOCCUPIED
 
 
+def _bx_frame(body: bytes) -> bytes:
+    header = b"\xc4\xa5" + struct.pack("<H", len(body))
+    return header + struct.pack("<H", crc16(header)) + body + struct.pack("<H", crc16(body))
+
+
+VALID_0A = HandleTransform(0x0A, HandleStatus.VALID, quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+                           pos_mm=(1.0, 2.0, -150.0), indicator=0.0,
+                           port_status=PortStatus(0x31), frame=1000)
+
+
+@pytest.mark.parametrize("payload_size", [0, 8, 40])
+@pytest.mark.parametrize("first", [True, False])
+def test_bx_block_of_unknown_status_is_left_out_and_the_others_kept(
+    payload_size: int, first: bool
+) -> None:
+    known = encode_bx_reply(TrackingReply((VALID_0A,), SystemStatus(0)))
+    known_blocks = known[6 + 1 : -4]  # the 0A block, between the count and the system status
+    odd = bytes([0x0B, 0x08]) + bytes(range(payload_size))
+    blocks = odd + known_blocks if first else known_blocks + odd
+    reply = decode_bx_reply(_bx_frame(bytes([2]) + blocks + struct.pack("<H", 0)))
+    assert reply.handles == (VALID_0A,)
+    assert reply.unknown == (UnknownBlock(0x0B, "0x08"),)
+
+
+def test_bx_unknown_block_that_fits_no_size_is_malformed() -> None:
+    body = bytes([1, 0x0B, 0x08]) + bytes(5) + struct.pack("<H", 0)
+    with pytest.raises(AuroraProtocolError, match="no reading"):
+        decode_bx_reply(_bx_frame(body))
+
+
+def test_tx_line_of_unknown_status_is_left_out_and_the_others_kept() -> None:
+    pose = "0A+09659-01830+01830+00000+001050-002025-015000+0000000000031000003E8"
+    reply = decode_tx_reply(f"02{pose}\n0BSATURATED000031\n0000")
+    assert [h.handle for h in reply.handles] == [0x0A]
+    assert reply.unknown == (UnknownBlock(0x0B, "SATURATED000"),)
+
+
 def test_bx_length_mismatch_is_a_protocol_error() -> None:
     with pytest.raises(AuroraProtocolError):
         decode_bx_reply(SPEC_BX[:-1])
@@ -203,7 +241,7 @@ def test_tx_unoccupied_handle_is_counted_but_left_out(unoccupied: str) -> None:
 
 @pytest.mark.parametrize(
     "text",
-    ["01", "020A" + "MISSING00000071000003E8\n0000", "010AGARBAGE\n0000", "00\n00"],
+    ["01", "020A" + "MISSING00000071000003E8\n0000", "010A+0965-01830\n0000", "00\n00"],
 )
 def test_malformed_tx_replies(text: str) -> None:
     with pytest.raises(AuroraProtocolError):

@@ -409,3 +409,71 @@ async def test_samples_iterator_ends_when_the_driver_stops(emulator: AuroraEmula
     assert len(received) == 3
     assert driver.latest() is received[-1]
     assert received[-1].system_status == SystemStatus(0)
+
+
+async def test_init_waits_for_the_unit_to_settle_after_its_reset(pose: PoseBox) -> None:
+    # A hung unit answers no probe: only a break brings it back, and its RESET is followed
+    # by a moment in which it drops commands; an INIT sent at once is lost (5 s on a real unit).
+    with AuroraEmulator(pose, QUICK) as emulator:
+        emulator.device.responsive = False
+        settings = replace(FAST, reconnect=False)
+        async with AuroraDriver(await open_transport(emulator.port), settings) as driver:
+            assert driver.state is DriverState.STREAMING
+            assert driver.stats.breaks == 1 and driver.stats.start_ups == 1
+        assert emulator.device.counters.dropped_while_settling == 0
+
+
+@pytest.mark.parametrize(
+    ("unit", "asked", "obtained"),
+    [
+        (replace(QUICK, freeze_tag="AURORA Rev 008"), 230400, 115200),  # no code A before 009
+        (replace(QUICK, usb=False), 921600, 230400),  # 921600 only on the USB port
+    ],
+)
+async def test_a_refused_speed_falls_back_to_the_next_one_and_is_not_asked_again(
+    pose: PoseBox, unit: AuroraEmulatorConfig, asked: int, obtained: int, tmp_path: Path
+) -> None:
+    with AuroraEmulator(pose, unit, link_path=tmp_path / "aurora") as emulator:
+        settings = replace(FAST, baudrate=asked)
+        async with AuroraDriver(await open_transport(emulator.port), settings) as driver:
+            await driver.first_valid_sample(2.0)
+            assert driver.link_speed == obtained and emulator.device.baud == obtained
+            assert list(driver.refused_speeds) == [asked]
+            assert "ERROR06" in driver.refused_speeds[asked]
+            assert driver.stats.start_ups == 1 and driver.stats.reconnects == 0
+            emulator.unplug()
+            await driver.wait_for_state(DriverState.RECONNECTING, timeout_s=2.0)
+            emulator.replug()
+            await driver.first_valid_sample(5.0)
+            assert driver.stats.reconnects == 1
+            # The unit kept its speed; the driver found it there and sent no second COMM.
+            assert emulator.device.counters.commands["COMM"] == 2
+
+
+async def test_hardware_handshake_is_asked_of_the_unit_and_set_on_the_port(
+    emulator: AuroraEmulator,
+) -> None:
+    settings = replace(FAST, hardware_handshake=True)
+    async with AuroraDriver(await open_transport(emulator.port), settings) as driver:
+        await driver.first_valid_sample(2.0)
+        assert driver.link_speed == 115200 and driver.link_handshake
+        assert emulator.device.handshake and emulator.host_handshake
+    # stop() sends COMM 00000: the unit is back at 9600 without handshake for the next client
+    assert emulator.device.baud == 9600 and not emulator.device.handshake
+
+
+async def test_a_handle_of_unknown_status_is_left_out_and_the_others_kept(
+    driver: AuroraDriver, emulator: AuroraEmulator, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Handle 0C with a status byte no Guide lists, 8 bytes after it, ahead of the sensor.
+    emulator.device.extra_bx_blocks = [bytes([0x0C, 0x08]) + bytes(8)]
+    with caplog.at_level("WARNING", logger="labd.aurora"):
+        async with asyncio.timeout(2.0):
+            while driver.stats.unknown_blocks < 3:
+                sample = await driver.next_sample()
+    assert [block.handle for block in sample.handles] == [0x0A]
+    assert _status(sample) is HandleStatus.VALID
+    assert driver.stats.protocol_errors == 0 and driver.stats.reconnects == 0
+    warnings = [r.getMessage() for r in caplog.records if "unknown status" in r.getMessage()]
+    assert warnings == ["port handle 0C reports an unknown status 0x08: left out, the other "
+                        "handles kept"]  # once, not at every poll

@@ -102,7 +102,7 @@ def test_progress_while_a_reset_is_waited_out_and_a_skipped_tool_go_to_stderr() 
     config = AuroraEmulatorConfig(time_scale=0.05, unprogrammed_tool=True)
     with AuroraEmulator(lambda: POSE, config) as emulator:
         with serial.Serial(emulator.port, 9600, timeout=1.0) as other_client:
-            other_client.write(encode_command("COMM", "30000"))  # leaves the unit at 38400
+            other_client.write(encode_command("COMM", "10000"))  # leaves the unit at 14400
             assert other_client.read_until(b"\r") == b"OKAYA896\r"
         code, lines, err = _run([emulator.port, "--frames", "2"])
         assert emulator.device.counters.resets == 1

@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from labd.core import ConfigError
 from labd.emulators import AuroraEmulator, AuroraEmulatorConfig, sensor_pose_from_bending
 from labd.hardware import (
     AuroraDriver,
@@ -38,6 +39,7 @@ from labd.hardware import (
     open_transport,
 )
 from labd.hardware.aurora import decode_reply, encode_command, encode_reply
+from labd.profiles import ToolDefinitionProfile, TrackerProfile
 
 REPOSITORY = Path(__file__).resolve().parents[2]
 POSE = sensor_pose_from_bending(math.radians(20.0), math.radians(30.0), (0.0, 0.0, -200.0))
@@ -71,7 +73,10 @@ async def _session(port: str, settings: AuroraSettings = DRIVER) -> AuroraDriver
 
 
 def _leave_unit_at(port: str, comm: str) -> None:
-    """Another client: opens at 9600, sends COMM (e.g. ``30000``: 38400) and goes away."""
+    """Another client: opens at 9600, sends COMM and goes away.
+
+    ``10000`` (14400) leaves the unit at a speed labd does not probe.
+    """
     with serial.Serial(port, 9600, timeout=1.0) as client:
         client.write(encode_command("COMM", comm))
         reply = decode_reply(client.read_until(b"\r"))
@@ -125,11 +130,11 @@ def test_a_session_killed_mid_tracking_leaves_a_unit_the_next_one_finds(
     assert driver.stats.breaks == 0 and emulator.device.counters.resets == 0
 
 
-async def test_a_unit_another_client_left_at_38400_is_reset_once(
+async def test_a_unit_another_client_left_at_14400_is_reset_once(
     emulator: AuroraEmulator,
 ) -> None:
-    _leave_unit_at(emulator.port, "30000")
-    assert emulator.device.baud == 38400  # neither 115200 nor 9600 hears it now
+    _leave_unit_at(emulator.port, "10000")
+    assert emulator.device.baud == 14400  # a speed the driver does not probe
     activities: list[str | None] = []
     driver = AuroraDriver(await open_transport(emulator.port), DRIVER,
                           on_activity=activities.append)
@@ -138,6 +143,17 @@ async def test_a_unit_another_client_left_at_38400_is_reset_once(
     assert driver.stats.breaks == 1 and emulator.device.counters.resets == 1
     assert "resetting the tracker, up to 0.6 s" in activities
     assert activities[-1] is None  # and the message is gone once the reset is over
+
+
+async def test_a_unit_another_client_left_at_57600_is_found_without_a_reset(
+    emulator: AuroraEmulator,
+) -> None:
+    _leave_unit_at(emulator.port, "40000")
+    assert emulator.device.baud == 57600  # neither 115200 nor 9600 hears it now
+    async with AuroraDriver(await open_transport(emulator.port), DRIVER) as driver:
+        await driver.first_valid_sample(2.0)
+        assert driver.link_speed == 115200
+    assert driver.stats.breaks == 0 and emulator.device.counters.resets == 0
 
 
 _SKSURGERY_SESSION = """
@@ -176,14 +192,14 @@ def test_start_after_scikit_surgerynditracker_left_the_unit_at_115200(
 async def test_a_six_second_reset_is_waited_out_with_a_single_break(tmp_path: Path) -> None:
     config = replace(UNIT, reset_s=6.0)  # 0.3 s here; the old 3 s cap scales to 0.15 s
     with AuroraEmulator(lambda: POSE, config) as emulator:
-        _leave_unit_at(emulator.port, "30000")
+        _leave_unit_at(emulator.port, "10000")
         old_cap = replace(DRIVER, reset_timeout_s=3.0 * SCALE, reconnect=False)
         with pytest.raises(AuroraTimeout, match=r"no RESET within 0\.15 s"):
             await _session(emulator.port, old_cap)
         async with asyncio.timeout(2.0):
             while emulator.device.resetting:
                 await asyncio.sleep(0.01)
-        _leave_unit_at(emulator.port, "30000")
+        _leave_unit_at(emulator.port, "10000")
         # The default, 12 s, waits it out.
         driver = await _session(emulator.port)
         assert driver.stats.breaks == 1 and emulator.device.counters.resets == 2
@@ -210,7 +226,7 @@ async def test_stale_bytes_before_the_break_and_before_reset_do_not_fail_start_u
 ) -> None:
     config = replace(UNIT, reset_noise=b"\x00")  # a break often leaves a NUL in the UART
     with AuroraEmulator(lambda: POSE, config) as emulator:
-        _leave_unit_at(emulator.port, "30000")
+        _leave_unit_at(emulator.port, "10000")
         transport = await open_transport(emulator.port)
         emulator.device.inject_output(b"\xf8")  # stale garbage from before
         driver = AuroraDriver(transport, DRIVER)
@@ -238,7 +254,7 @@ async def test_silence_is_reset_once_and_reported_in_words() -> None:
 async def test_real_timing_a_slow_init_after_a_two_second_reset() -> None:
     config = AuroraEmulatorConfig(init_s=1.0, pinit_s=0.2, tstart_s=0.2, reset_s=2.0)
     with AuroraEmulator(lambda: POSE, config) as emulator:
-        _leave_unit_at(emulator.port, "30000")
+        _leave_unit_at(emulator.port, "10000")
         activities: list[str | None] = []
         started = time.monotonic()
         driver = AuroraDriver(await open_transport(emulator.port), on_activity=activities.append)
@@ -281,6 +297,43 @@ async def test_a_second_tool_without_srom_is_left_out_and_named(tmp_path: Path) 
             assert list(driver.skipped_handles) == [0x0B]
             assert "ERROR13" in driver.skipped_handles[0x0B]
             assert "unable to initialise the port handle" in driver.skipped_handles[0x0B]
+            # ... and the message says what to do: name a .rom file for its port.
+            assert "port 2 has no programmed SROM" in driver.skipped_handles[0x0B]
+            assert "tool_definitions" in driver.skipped_handles[0x0B]
+
+
+# 752 bytes, the size of an NDI .rom file: not a multiple of PVWR's 64, so the last is padded.
+ROM = (b"NDI\x00" + bytes(range(256)) * 3)[:752]
+
+
+async def test_a_tool_without_srom_is_initialised_from_the_rom_file_named_for_its_port(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / "roms").mkdir()
+    (tmp_path / "roms" / "sensor.rom").write_bytes(ROM)
+    definition = ToolDefinitionProfile(port=2, rom="roms/sensor.rom")
+    tracker = TrackerProfile(tool_definitions=(definition,))
+    from_profile = AuroraSettings.from_profile(tracker, tmp_path / "bench.toml")
+    settings = replace(DRIVER, tool_definitions=from_profile.tool_definitions)
+    with AuroraEmulator(lambda: POSE, replace(UNIT, unprogrammed_tool=True)) as emulator:
+        async with AuroraDriver(await open_transport(emulator.port), settings) as driver:
+            sample, _ = await driver.first_valid_sample(2.0)
+            assert driver.handles == (0x0A, 0x0B)
+            assert driver.skipped_handles == {} and driver.defined_handles == {0x0B: 2}
+            assert [h.handle for h in sample.handles] == [0x0A, 0x0B]
+            assert emulator.device.tool_definition(2) == ROM + bytes(768 - 752)
+            assert emulator.device.tool_definition(1) == b""  # the programmed sensor: untouched
+            assert emulator.device.counters.commands["PVWR"] == 12
+
+
+def test_an_unreadable_rom_file_is_a_config_error_naming_its_key(tmp_path: Path) -> None:
+    tracker = TrackerProfile(tool_definitions=(ToolDefinitionProfile(port=2, rom="none.rom"),))
+    with pytest.raises(ConfigError, match=r"tracker\.tool_definitions\.0\.rom.*none\.rom"):
+        AuroraSettings.from_profile(tracker, tmp_path / "bench.toml")
+    (tmp_path / "big.rom").write_bytes(bytes(2048))
+    tracker = TrackerProfile(tool_definitions=(ToolDefinitionProfile(port=2, rom="big.rom"),))
+    with pytest.raises(ConfigError, match=r"1\.\.1024 bytes"):
+        AuroraSettings.from_profile(tracker, tmp_path / "bench.toml")
 
 
 async def test_a_failed_handle_flow_after_tstop_still_restarts_tracking(

@@ -14,6 +14,7 @@ from labd.hardware.aurora._codec import (
     Quaternion,
     SystemStatus,
     TrackingReply,
+    UnknownBlock,
     decode_bx_header,
     decode_bx_reply,
     decode_command,
@@ -30,11 +31,16 @@ from labd.hardware.aurora._codec import (
 from labd.hardware.aurora._crc import crc16, crc16_hex
 from labd.hardware.aurora._driver import (
     COMM_BAUD_CODES,
+    FALLBACK_SPEEDS,
+    MAX_TOOL_DEFINITION_BYTES,
+    PROBE_SPEEDS,
     AuroraDriver,
     AuroraSettings,
     AuroraStats,
     DriverState,
+    ToolDefinition,
     TrackerSample,
+    port_of_location,
 )
 from labd.hardware.aurora._errors import (
     ERROR_MEANINGS,
@@ -51,8 +57,11 @@ __all__ = [
     "BX_START",
     "COMM_BAUD_CODES",
     "ERROR_MEANINGS",
+    "FALLBACK_SPEEDS",
+    "MAX_TOOL_DEFINITION_BYTES",
     "OPTION_OUT_OF_VOLUME",
     "OPTION_TRANSFORMS",
+    "PROBE_SPEEDS",
     "AuroraCRCError",
     "AuroraDisconnected",
     "AuroraDriver",
@@ -73,8 +82,10 @@ __all__ = [
     "Position",
     "Quaternion",
     "SystemStatus",
+    "ToolDefinition",
     "TrackerSample",
     "TrackingReply",
+    "UnknownBlock",
     "crc16",
     "crc16_hex",
     "decode_bx_header",
@@ -89,4 +100,5 @@ __all__ = [
     "encode_phsr",
     "encode_reply",
     "encode_tx_reply",
+    "port_of_location",
 ]

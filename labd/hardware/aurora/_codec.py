@@ -109,11 +109,27 @@ class HandleTransform:
 
 
 @dataclass(frozen=True)
+class UnknownBlock:
+    """A handle block whose status this codec does not know (a newer firmware's, say).
+
+    ``status`` is the BX status byte in hex (``"0x08"``) or the start of the TX line.
+    """
+
+    handle: int
+    status: str
+
+
+@dataclass(frozen=True)
 class TrackingReply:
-    """A whole BX or TX reply: every handle's block and the system status."""
+    """A whole BX or TX reply: every handle's block and the system status.
+
+    ``unknown`` lists the blocks left out because their status is unknown; the other
+    handles are still decoded.
+    """
 
     handles: tuple[HandleTransform, ...]
     system_status: SystemStatus
+    unknown: tuple[UnknownBlock, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -209,7 +225,14 @@ _MISSING_BLOCK = struct.Struct("<II")  # port status, frame
 
 
 def decode_bx_reply(raw: bytes) -> TrackingReply:
-    """Parse a whole BX reply (header, body, body CRC) as in section 6."""
+    """Parse a whole BX reply (header, body, body CRC) as in section 6.
+
+    A block with an unknown status byte cannot say how long it is: each known block size
+    (none, MISSING's, VALID's) is tried, and the one after which the rest of the reply
+    parses to its exact end, with the fewest unknown blocks, is taken. The block is left out
+    and named in ``TrackingReply.unknown``; if no size or more than one fits, the reply is
+    malformed.
+    """
     length = decode_bx_header(raw[:BX_HEADER_SIZE])
     if len(raw) != length + 8:
         raise AuroraProtocolError(f"BX reply is {len(raw)} bytes, its header says {length + 8}")
@@ -217,44 +240,78 @@ def decode_bx_reply(raw: bytes) -> TrackingReply:
     (body_crc,) = struct.unpack_from("<H", raw, BX_HEADER_SIZE + length)
     if body_crc != crc16(body):
         raise AuroraCRCError(f"BX body CRC {body_crc:04X} received, {crc16(body):04X} computed")
-    try:
-        count = body[0]
-        offset = 1
-        handles = []
-        for _ in range(count):
-            handle, status_byte = body[offset], body[offset + 1]
-            offset += 2
-            status = HandleStatus(status_byte)
-            if status is HandleStatus.VALID:
-                values = _VALID_BLOCK.unpack_from(body, offset)
-                offset += _VALID_BLOCK.size
-                handles.append(
-                    HandleTransform(
-                        handle,
-                        status,
-                        quat_wxyz=(values[0], values[1], values[2], values[3]),
-                        pos_mm=(values[4], values[5], values[6]),
-                        indicator=values[7],
-                        port_status=PortStatus(values[8]),
-                        frame=values[9],
-                    )
-                )
-            elif status is HandleStatus.MISSING:
-                port_status, frame = _MISSING_BLOCK.unpack_from(body, offset)
-                offset += _MISSING_BLOCK.size
-                handles.append(
-                    HandleTransform(
-                        handle, status, port_status=PortStatus(port_status), frame=frame
-                    )
-                )
-            else:
-                handles.append(HandleTransform(handle, status))
-        if offset + 2 != length:
-            raise ValueError(f"{length - offset - 2} unexplained bytes")
-        (system_status,) = struct.unpack_from("<H", body, offset)
-    except (IndexError, ValueError, struct.error) as exc:
-        raise AuroraProtocolError(f"BX body is malformed: {exc}") from exc
-    return TrackingReply(tuple(handles), SystemStatus(system_status))
+    if length < 3:
+        raise AuroraProtocolError(f"BX body is malformed: {length} bytes")
+    parses = _bx_blocks(body, 1, body[0], length - 2)
+    if parses:  # the readings with the fewest unknown blocks: the others take data for status
+        fewest = min(_unknowns(p) for p in parses)
+        parses = [p for p in parses if _unknowns(p) == fewest]
+    if len(parses) != 1:
+        why = "no reading" if not parses else f"{len(parses)} readings"
+        raise AuroraProtocolError(f"BX body is malformed: {why} of its {body[0]} handle blocks fit")
+    (blocks,) = parses
+    (system_status,) = struct.unpack_from("<H", body, length - 2)
+    return TrackingReply(
+        tuple(b for b in blocks if isinstance(b, HandleTransform)),
+        SystemStatus(system_status),
+        tuple(b for b in blocks if isinstance(b, UnknownBlock)),
+    )
+
+
+_UNKNOWN_BLOCK_SIZES = (0, _MISSING_BLOCK.size, _VALID_BLOCK.size)
+_KNOWN_STATUSES = frozenset(int(status) for status in HandleStatus)
+_Block = HandleTransform | UnknownBlock
+
+
+def _unknowns(blocks: list[_Block]) -> int:
+    return sum(isinstance(block, UnknownBlock) for block in blocks)
+
+
+def _bx_blocks(body: bytes, offset: int, count: int, end: int) -> list[list[_Block]]:
+    """Every way ``count`` handle blocks from ``offset`` fill the body exactly up to ``end``."""
+    if count == 0:
+        return [[]] if offset == end else []
+    if offset + 2 > end:
+        return []
+    handle, status_byte = body[offset], body[offset + 1]
+    offset += 2
+    readings: list[list[_Block]] = []
+    if status_byte in _KNOWN_STATUSES:
+        status = HandleStatus(status_byte)
+        block, size = _known_bx_block(body, offset, end, handle, status)
+        if block is not None:
+            readings = [[block, *rest] for rest in _bx_blocks(body, offset + size, count - 1, end)]
+        return readings
+    unknown = UnknownBlock(handle, f"0x{status_byte:02x}")
+    for size in _UNKNOWN_BLOCK_SIZES:
+        readings += [[unknown, *rest] for rest in _bx_blocks(body, offset + size, count - 1, end)]
+    return readings
+
+
+def _known_bx_block(
+    body: bytes, offset: int, end: int, handle: int, status: HandleStatus
+) -> tuple[HandleTransform | None, int]:
+    if status is HandleStatus.VALID:
+        if offset + _VALID_BLOCK.size > end:
+            return None, 0
+        values = _VALID_BLOCK.unpack_from(body, offset)
+        return HandleTransform(
+            handle,
+            status,
+            quat_wxyz=(values[0], values[1], values[2], values[3]),
+            pos_mm=(values[4], values[5], values[6]),
+            indicator=values[7],
+            port_status=PortStatus(values[8]),
+            frame=values[9],
+        ), _VALID_BLOCK.size
+    if status is HandleStatus.MISSING:
+        if offset + _MISSING_BLOCK.size > end:
+            return None, 0
+        port_status, frame = _MISSING_BLOCK.unpack_from(body, offset)
+        return HandleTransform(
+            handle, status, port_status=PortStatus(port_status), frame=frame
+        ), _MISSING_BLOCK.size
+    return HandleTransform(handle, status), 0
 
 
 _TX_POSE = re.compile(
@@ -269,25 +326,33 @@ def decode_tx_reply(text: str) -> TrackingReply:
 
     ``DISABLED`` may stand alone (the Guide) or be followed by more fields (as sawNDITracker
     assumes); everything up to the line feed is skipped. An ``UNOCCUPIED`` handle (a port
-    whose tool was pulled out) is counted in ``NN`` but, as ndicapi does, left out.
+    whose tool was pulled out) is counted in ``NN`` but, as ndicapi does, left out. A line of
+    no known form (its own line, so the others stay readable) goes to ``unknown``.
     """
     try:
         count = int(text[:2], 16)
         lines = text[2:].split("\n")
         if len(lines) != count + 1:
             raise ValueError(f"{len(lines) - 1} handle lines for {count} handles")
-        handles = [
-            _decode_tx_handle(line) for line in lines[:count] if line[2:12] != "UNOCCUPIED"
-        ]
+        handles: list[HandleTransform] = []
+        unknown: list[UnknownBlock] = []
+        for line in lines[:count]:
+            if line[2:12] == "UNOCCUPIED":
+                continue
+            block = _decode_tx_handle(line)
+            if isinstance(block, UnknownBlock):
+                unknown.append(block)
+            else:
+                handles.append(block)
         if len(lines[count]) != 4:
             raise ValueError(f"system status {lines[count]!r} is not 4 hex digits")
         system_status = SystemStatus(int(lines[count], 16))
     except ValueError as exc:
         raise AuroraProtocolError(f"TX reply {text!r} is malformed: {exc}") from exc
-    return TrackingReply(tuple(handles), system_status)
+    return TrackingReply(tuple(handles), system_status, tuple(unknown))
 
 
-def _decode_tx_handle(line: str) -> HandleTransform:
+def _decode_tx_handle(line: str) -> HandleTransform | UnknownBlock:
     handle = int(line[:2], 16)
     rest = line[2:]
     if rest.startswith("DISABLED"):
@@ -311,7 +376,9 @@ def _decode_tx_handle(line: str) -> HandleTransform:
             port_status=PortStatus(int(match["port"], 16)),
             frame=int(match["frame"], 16),
         )
-    raise ValueError(f"handle block {line!r}")
+    if rest[:1].isdigit() or rest[:1] in "+-":
+        raise ValueError(f"handle block {line!r}")  # a damaged pose, not a new status
+    return UnknownBlock(handle, rest[:12])
 
 
 # -- device side -----------------------------------------------------------------------------
@@ -361,9 +428,15 @@ def encode_phsr(handles: Sequence[PortHandle]) -> str:
     return f"{len(handles):02X}" + "".join(f"{h.handle:02X}{int(h.flags):03X}" for h in handles)
 
 
-def encode_bx_reply(reply: TrackingReply) -> bytes:
-    """Encode a whole BX reply: header, body and body CRC (section 6)."""
-    body = bytearray([len(reply.handles)])
+def encode_bx_reply(reply: TrackingReply, raw_blocks: Sequence[bytes] = ()) -> bytes:
+    """Encode a whole BX reply: header, body and body CRC (section 6).
+
+    ``raw_blocks`` (handle, status byte, payload: each as sent) go first, before the
+    reply's handles: how an emulator sends a block of a status this codec does not know.
+    """
+    body = bytearray([len(reply.handles) + len(raw_blocks)])
+    for raw_block in raw_blocks:
+        body += raw_block
     for block in reply.handles:
         body += bytes([block.handle, int(block.status)])
         if block.status is HandleStatus.VALID:

@@ -4,13 +4,15 @@
 tracker and then keeps polling ``BX 0801`` (``TX 0801`` if BX is refused, or if asked for)
 from a task. Start-up survives whatever the last session left behind:
 
-1. find the unit's speed: ``ECHO`` at the configured speed, then at 9600 (a unit left at
-   115200 by a crash or another NDI tool answers at once; a cleanly stopped one at 9600);
-2. only if neither answers, flush and send a serial break, and wait out the reset (up to
+1. find the unit's speed: ``ECHO`` at the configured speed, then at 9600, then at the other
+   usual speeds (:data:`PROBE_SPEEDS`: a unit left at 115200 or 57600 by a crash or another
+   NDI tool answers at once; a cleanly stopped one at 9600);
+2. only if none answers, flush and send a serial break, and wait out the reset (up to
    ``reset_timeout_s``, 12 s: the Guide's worst case), never breaking again while it runs;
-3. INIT (up to ``init_timeout_s``), whose answer must be ``OKAY``; VER 4; COMM to the
-   configured speed; the PHSR 01/02/03 handle flow with PHF/PINIT/PENA, skipping (and naming)
-   handles whose PINIT fails; TSTART.
+3. 100 ms after a ``RESET`` (as ndicapi waits), INIT (up to ``init_timeout_s``), whose answer
+   must be ``OKAY``; VER 4; COMM to the configured speed, or to the next slower one the unit
+   accepts (:data:`FALLBACK_SPEEDS`), with hardware handshake if asked; the PHSR 01/02/03
+   handle flow with PHF/PINIT/PENA, skipping (and naming) handles whose PINIT fails; TSTART.
 
 :meth:`AuroraDriver.stop` sends TSTOP and COMM back to 9600, so the next session needs no
 reset. :attr:`AuroraDriver.activity` names a slow step while it runs ("resetting the tracker,
@@ -34,8 +36,10 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, replace
 from enum import Enum
+from pathlib import Path
 from typing import Literal, TypeVar
 
+from labd.core import ConfigError
 from labd.hardware._transport import SerialTransport, TransportError, TransportTimeout
 from labd.hardware.aurora._codec import (
     BX_HEADER_SIZE,
@@ -63,6 +67,7 @@ from labd.hardware.aurora._errors import (
     AuroraSetupError,
     AuroraTimeout,
 )
+from labd.profiles import TrackerProfile
 
 #: COMM baud codes (Guide p.16-17).
 COMM_BAUD_CODES: dict[int, str] = {
@@ -75,13 +80,60 @@ COMM_BAUD_CODES: dict[int, str] = {
     921600: "6",
     230400: "A",
 }
+#: Speeds COMM falls back through, fastest first, when the unit refuses one (921600 is
+#: USB-only and, like 230400, needs firmware 009+); 14400 is left out (reported to
+#: garble frame numbers).
+FALLBACK_SPEEDS: tuple[int, ...] = (921600, 230400, 115200, 57600, 38400, 19200, 9600)
+#: Speeds probed (after the configured one) before a break: 9600 first (a unit stopped
+#: cleanly or just powered on), then what NDI tools and earlier sessions commonly leave.
+PROBE_SPEEDS: tuple[int, ...] = (9600, 115200, 230400, 921600, 57600, 38400, 19200)
 _FRAME_STEP = 8
 _T = TypeVar("_T")
 _FRAME_MODULUS = 1 << 32
 _RESET_LINE = b"RESETBE6F\r"
 _COMM_SETTLE_S = 0.1  # the Guide: switch ~100 ms after COMM's OKAY
+_RESET_SETTLE_S = 0.1  # ndicapi waits 100 ms after RESET before INIT: an early INIT is lost
 _DRAIN_QUIET_S = 0.02  # silence that ends the rest of a garbled reply
 log = logging.getLogger("labd.aurora")
+
+
+#: PVWR writes a tool definition 64 bytes at a time; ndicapi reads at most 1024 from a file.
+_PVWR_CHUNK = 64
+MAX_TOOL_DEFINITION_BYTES = 1024
+
+
+@dataclass(frozen=True)
+class ToolDefinition:
+    """A tool definition (the content of a ``.rom`` file) for the sensor in ``port``.
+
+    Written with PVWR to the port's handle before PINIT, it stands in for a sensor's
+    unprogrammed SROM (NDI's suggested route for ``ERROR13``).
+    """
+
+    port: int
+    rom: bytes
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.port <= 99:
+            raise ValueError(f"tool port {self.port} is not 1..99")
+        if not 0 < len(self.rom) <= MAX_TOOL_DEFINITION_BYTES:
+            raise ValueError(f"a tool definition is 1..{MAX_TOOL_DEFINITION_BYTES} bytes, "
+                             f"{self.name or 'this one'} has {len(self.rom)}")
+
+    @classmethod
+    def from_file(cls, port: int, path: str | Path) -> ToolDefinition:
+        """Read ``path``; raises ``ValueError`` (with the file named) if it cannot be used."""
+        try:
+            rom = Path(path).read_bytes()
+        except OSError as exc:
+            raise ValueError(f"cannot read the tool definition {path}: {exc.strerror}") from exc
+        return cls(port, rom, name=str(path))
+
+    def chunks(self) -> list[tuple[int, bytes]]:
+        """``(address, 64 bytes)`` pairs as PVWR writes them, the last padded with zeros."""
+        return [(address, self.rom[address:address + _PVWR_CHUNK].ljust(_PVWR_CHUNK, b"\0"))
+                for address in range(0, len(self.rom), _PVWR_CHUNK)]
 
 
 class DriverState(Enum):
@@ -100,7 +152,10 @@ class AuroraSettings:
     """How the driver talks to the tracker.
 
     Attributes:
-        baudrate: the speed COMM switches to after INIT [baud]; 9600 sends no COMM.
+        baudrate: the speed COMM switches to after INIT [baud]; 9600 sends no COMM. A speed
+            the unit refuses falls back to the next of :data:`FALLBACK_SPEEDS`.
+        hardware_handshake: ask COMM for RTS/CTS handshaking and use it on the port (NDI
+            advises it at high speeds; the cable must carry RTS and CTS).
         reply_format: ``"bx"`` (binary) or ``"tx"`` (text) tracking replies.
         poll_period_s: time between BX/TX requests [s]; half the 25 ms frame period, so a
             new frame is seen within 12.5 ms of being measured.
@@ -114,9 +169,12 @@ class AuroraSettings:
         max_consecutive_failures: failed polls in a row that trigger a reconnection.
         reconnect: reopen the port and restart after a failure (else the driver fails).
         reconnect_delay_s: first and longest pause between reconnection attempts [s].
+        tool_definitions: ``.rom`` contents written to the handle of their port before
+            PINIT, for sensors without a programmed SROM.
     """
 
     baudrate: int = 115200
+    hardware_handshake: bool = False
     reply_format: Literal["bx", "tx"] = "bx"
     poll_period_s: float = 0.0125
     reply_timeout_s: float = 0.5
@@ -127,6 +185,28 @@ class AuroraSettings:
     max_consecutive_failures: int = 8
     reconnect: bool = True
     reconnect_delay_s: tuple[float, float] = (0.05, 1.0)
+    tool_definitions: tuple[ToolDefinition, ...] = ()
+
+    @classmethod
+    def from_profile(
+        cls, tracker: TrackerProfile, source: str | Path = "", **overrides: object
+    ) -> AuroraSettings:
+        """The settings a profile's ``[tracker]`` table asks for, its ``.rom`` files read.
+
+        ``source`` is the profile file: relative ``rom`` paths are taken from its folder.
+        Raises :class:`ConfigError` naming the key of a file that cannot be read.
+        """
+        folder = Path(source).parent if source else Path.cwd()
+        definitions = []
+        for index, entry in enumerate(tracker.tool_definitions):
+            try:
+                definitions.append(ToolDefinition.from_file(entry.port, folder / entry.rom))
+            except ValueError as exc:
+                raise ConfigError(source or "profile", f"tracker.tool_definitions.{index}.rom",
+                                  str(exc)) from exc
+        settings = cls(baudrate=tracker.baud, hardware_handshake=tracker.hardware_handshake,
+                       tool_definitions=tuple(definitions))
+        return replace(settings, **overrides)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         for name in ("poll_period_s", "reply_timeout_s", "probe_timeout_s", "init_timeout_s",
@@ -138,6 +218,9 @@ class AuroraSettings:
             raise ValueError(f"baudrate {self.baudrate} has no COMM code")
         if self.reply_format not in ("bx", "tx"):
             raise ValueError(f"reply_format must be 'bx' or 'tx', got {self.reply_format!r}")
+        ports = [definition.port for definition in self.tool_definitions]
+        if len(set(ports)) != len(ports):
+            raise ValueError(f"tool_definitions name a port twice: {ports}")
 
 
 @dataclass(frozen=True)
@@ -182,6 +265,7 @@ class AuroraStats:
     reconnects: int = 0
     start_ups: int = 0
     breaks: int = 0
+    unknown_blocks: int = 0
 
 
 class AuroraDriver:
@@ -214,14 +298,23 @@ class AuroraDriver:
         self.handles: tuple[int, ...] = ()
         #: Handles left out because the unit refused to initialise them, and why.
         self.skipped_handles: dict[int, str] = {}
-        #: WARNING replies received (command, reply), newest last.
+        #: Handles given a tool definition (PVWR) at the last start-up, and their port.
+        self.defined_handles: dict[int, int] = {}
+        #: WARNING replies (command, reply) and unknown handle statuses, newest last.
         self.warnings: list[tuple[str, str]] = []
         self.last_error: AuroraError | None = None
         self._on_activity = on_activity
         self._activity: str | None = None
         self._unit_speed: int | None = None  # the speed the unit is at, once known
+        #: Speeds the unit refused with COMM (kept across reconnections: it will again).
+        self.refused_speeds: dict[int, str] = {}
+        #: The line speed [baud] and handshake in use since the last start-up.
+        self.link_speed: int | None = None
+        self.link_handshake = False
         self._tracking = False
         self._break_sent_s: float | None = None  # loop time of a break whose RESET is due
+        self._reset_seen_s: float | None = None  # loop time the last RESET line arrived
+        self._unknown_seen: set[tuple[int, str]] = set()
         self._echo_count = 0
         self._started_s = -float("inf")  # when the last start-up ended (driver's clock)
 
@@ -385,19 +478,14 @@ class AuroraDriver:
     async def _start_up(self) -> None:
         self._stats = replace(self._stats, start_ups=self._stats.start_ups + 1)
         self._tracking = False
+        self.defined_handles = {}
         try:
             speed = await self._find_speed()
             self._set_activity("initialising the tracker (INIT)")
+            await self._settle_after_reset()
             await self._init()
             self.firmware = await self._firmware()
-            if speed != self.settings.baudrate:
-                code = COMM_BAUD_CODES[self.settings.baudrate]
-                await self._command("COMM", f"{code}0000", okay=True)  # 8N1, no handshake
-                self._unit_speed = self.settings.baudrate
-                await asyncio.sleep(_COMM_SETTLE_S)
-                await self._transport_call(
-                    self._transport.set_baudrate(self.settings.baudrate)
-                )
+            await self._raise_speed(speed)
             self.handles = await self._enable_handles()
             self._set_activity("starting tracking (TSTART)")
             await self._command("TSTART", timeout_s=self.settings.setup_timeout_s, okay=True)
@@ -407,9 +495,43 @@ class AuroraDriver:
         self._last_frame = None
         self._started_s = self._clock()
 
+    def _wanted_speeds(self) -> list[int]:
+        """The configured speed, then the slower fallbacks, minus those the unit refused."""
+        wanted = self.settings.baudrate
+        speeds = dict.fromkeys([wanted, *(s for s in FALLBACK_SPEEDS if s < wanted)])
+        return [s for s in speeds if s not in self.refused_speeds] or [9600]
+
+    async def _raise_speed(self, found: int) -> None:
+        """COMM to the fastest wanted speed the unit accepts (the unit is at ``found``).
+
+        A refusal (ERRORxx) leaves the unit at its speed; the next slower one is tried, and
+        the refusal remembered, so a reconnection does not ask again.
+        """
+        handshake = self.settings.hardware_handshake
+        for speed in self._wanted_speeds():
+            if speed == found and not handshake:
+                break  # already there: a unit at this speed keeps it, and 9600 needs no COMM
+            code = COMM_BAUD_CODES.get(speed)
+            if code is None:
+                continue
+            try:
+                await self._command("COMM", f"{code}000{int(handshake)}", okay=True)  # 8N1
+            except AuroraReplyError as exc:
+                self.refused_speeds[speed] = str(exc)
+                log.warning("the tracker refused %d baud (%s); trying a slower speed", speed, exc)
+                continue
+            await asyncio.sleep(_COMM_SETTLE_S)
+            await self._transport_call(self._transport.set_baudrate(speed))
+            await self._transport_call(self._transport.set_rtscts(handshake))
+            self._unit_speed = speed
+            self.link_speed, self.link_handshake = speed, handshake
+            return
+        self.link_speed, self.link_handshake = found, False
+
     async def _find_speed(self) -> int:
         """Return the speed the unit answers at, resetting it if it answers at none."""
-        speeds = dict.fromkeys((self.settings.baudrate, 9600))
+        await self._transport_call(self._transport.set_rtscts(False))
+        speeds = dict.fromkeys((self.settings.baudrate, *PROBE_SPEEDS))
         for speed in speeds:
             self._set_activity(f"looking for the tracker at {speed} baud")
             await self._transport_call(self._transport.set_baudrate(speed))
@@ -464,12 +586,23 @@ class AuroraDriver:
                     break
                 if raw.endswith(_RESET_LINE):  # bytes before it are line noise
                     self._break_sent_s = None
+                    self._reset_seen_s = loop.time()
                     self._transport.discard_input()
                     return
         raise AuroraTimeout(
             f"{self._transport.url}: no RESET within {limit:g} s of a serial break: "
             "is the tracker switched on and its cable plugged in?"
         )
+
+    async def _settle_after_reset(self) -> None:
+        """Give a unit that has just sent ``RESET`` its 100 ms before the first command."""
+        if self._reset_seen_s is None:
+            return
+        loop = asyncio.get_running_loop()
+        remaining = self._reset_seen_s + _RESET_SETTLE_S - loop.time()
+        self._reset_seen_s = None
+        if remaining > 0:
+            await asyncio.sleep(remaining)
 
     async def _init(self) -> None:
         """INIT; its answer must be OKAY (a late RESET line is skipped, not taken for it)."""
@@ -506,6 +639,7 @@ class AuroraDriver:
             if not pending:
                 break
             for entry in pending:
+                port = await self._write_tool_definition(entry.handle)
                 self._set_activity(f"initialising port handle {entry.handle:02X} (SROM)")
                 try:
                     await self._command(
@@ -513,8 +647,9 @@ class AuroraDriver:
                         okay=True,
                     )
                 except AuroraReplyError as exc:
-                    refused[entry.handle] = str(exc)
-                    log.warning("port handle %02X left out: %s", entry.handle, exc)
+                    refused[entry.handle] = await self._why_refused(entry.handle, port, exc)
+                    log.warning("port handle %02X left out: %s", entry.handle,
+                                refused[entry.handle])
         self.skipped_handles = refused
         for _ in range(16):
             pending = list(await self._phsr("03"))
@@ -527,6 +662,39 @@ class AuroraDriver:
             why = "".join(f"; handle {h:02X}: {reason}" for h, reason in refused.items())
             raise AuroraSetupError(f"no sensor could be enabled: is a tool plugged in?{why}")
         return enabled
+
+    async def _port_of(self, handle: int) -> int | None:
+        """The tool port (1-based) of ``handle``: PHINF option 0020, the port location."""
+        try:
+            location = await self._command("PHINF", f"{handle:02X}0020")
+        except (AuroraReplyError, AuroraProtocolError):
+            return None
+        return port_of_location(location)
+
+    async def _write_tool_definition(self, handle: int) -> int | None:
+        """PVWR the definition named for ``handle``'s port, if any; returns the port."""
+        if not self.settings.tool_definitions or handle in self.defined_handles:
+            return self.defined_handles.get(handle)
+        port = await self._port_of(handle)
+        definition = next((d for d in self.settings.tool_definitions if d.port == port), None)
+        if definition is None or port is None:
+            return port
+        self._set_activity(f"writing the tool definition {definition.name} to port {port}")
+        for address, chunk in definition.chunks():
+            await self._command("PVWR", f"{handle:02X}{address:04X}{chunk.hex().upper()}",
+                                okay=True)
+        self.defined_handles[handle] = port
+        log.info("tool definition %s written to port %d (handle %02X)",
+                 definition.name, port, handle)
+        return port
+
+    async def _why_refused(self, handle: int, port: int | None, exc: AuroraReplyError) -> str:
+        if exc.code != 0x13 or handle in self.defined_handles:
+            return str(exc)
+        port = port if port is not None else await self._port_of(handle)
+        where = f"port {port}" if port is not None else "its port"
+        return (f"{exc}: the sensor in {where} has no programmed SROM; name its .rom file in "
+                f"the profile ([[tracker.tool_definitions]] port = {port or 'N'}, rom = ...)")
 
     async def _phsr(self, option: str) -> tuple[PortHandle, ...]:
         return decode_phsr(await self._command("PHSR", option))
@@ -627,6 +795,8 @@ class AuroraDriver:
         return decode_bx_reply(header + rest)
 
     def _publish(self, reply: TrackingReply) -> None:
+        if reply.unknown:
+            self._warn_unknown(reply)
         frames = [h.frame for h in reply.handles if h.frame is not None]
         frame = max(frames) if frames else None
         skipped = 0
@@ -663,6 +833,19 @@ class AuroraDriver:
             frames_skipped=skipped,
         )
         self._wake_waiters()
+
+    def _warn_unknown(self, reply: TrackingReply) -> None:
+        self._stats = replace(
+            self._stats, unknown_blocks=self._stats.unknown_blocks + len(reply.unknown)
+        )
+        for block in reply.unknown:
+            key = (block.handle, block.status)
+            if key not in self._unknown_seen:  # once per kind: the poll runs at 80 Hz
+                self._unknown_seen.add(key)
+                log.warning("port handle %02X reports an unknown status %s: left out, the "
+                            "other handles kept", block.handle, block.status)
+                self.warnings = [*self.warnings[-19:], (f"handle {block.handle:02X}",
+                                                         f"unknown status {block.status}")]
 
     def _count_failure(self, exc: AuroraError) -> None:
         self.last_error = exc
@@ -780,6 +963,16 @@ class AuroraDriver:
         if self._state in (DriverState.CLOSED, DriverState.FAILED):
             reason = f": {self.last_error}" if self.last_error is not None else ""
             raise AuroraDisconnected(f"the driver is {self._state.value}{reason}")
+
+
+def port_of_location(location: str) -> int | None:
+    """The 1-based tool port in a PHINF port location (None if it names none).
+
+    14 characters: the device number (8), the system (1), wired or wireless (1), the port
+    (2 decimal digits), the channel (2 hex digits).
+    """
+    digits = location[10:12]
+    return int(digits) if len(location) == 14 and digits.isdigit() and int(digits) > 0 else None
 
 
 def _usable(block: HandleTransform) -> bool:
