@@ -2,7 +2,7 @@
 
 Run by hand:  .venv/bin/python benchmarks/aurora_startup.py [--repeat 3]
 Scenarios: the unit at 9600 (a clean labd stop), at 115200 and tracking (a killed session, or
-scikit-surgerynditracker's close()), at 38400 (a speed labd never tries: a break and a 3 s reset).
+scikit-surgerynditracker's close()), at 14400 (a speed labd never probes: a break and a 3 s reset).
 The emulator's latencies are the real unit's (INIT 0.1 s, PINIT 2 s, TSTART 1 s, reset 3 s) and
 the driver's settings are its defaults. Reports the median time from ``start()`` to the first
 VALID, in-volume frame, measured in one run, and each scenario's ratio to the clean one.
@@ -47,7 +47,7 @@ async def _scenario(name: str) -> tuple[float, int]:
         else:
             await _start(emulator.port, stop=True)
             transport = await open_transport(emulator.port)
-            await transport.write(encode_command("COMM", "30000"))  # another client
+            await transport.write(encode_command("COMM", "10000"))  # another client
             await transport.read_until(b"\r", timeout_s=1.0)
             await transport.close()
         return await _start(emulator.port, stop=True)
@@ -57,7 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
-    names = ["at 9600 (clean stop)", "at 115200, tracking (killed)", "at 38400 (reset needed)"]
+    names = ["at 9600 (clean stop)", "at 115200, tracking (killed)", "at 14400 (reset needed)"]
     medians = {}
     for name in names:
         runs = [asyncio.run(_scenario(name)) for _ in range(args.repeat)]

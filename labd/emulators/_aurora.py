@@ -47,7 +47,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from labd.hardware import listen_for_breaks
+from labd.hardware import listen_for_breaks, listen_for_latency_requests
 from labd.hardware.aurora import (
     BX_START,
     AuroraProtocolError,
@@ -139,6 +139,11 @@ class AuroraEmulatorConfig:
     ``usb`` (the host is on the unit's USB port, not its RS-232 one) and the firmware revision
     (the last three digits of ``freeze_tag``) is 009 or later; 230400 (code A) before 009;
     ndicapi's code 7 (1228739), which the Aurora's Guide does not list.
+
+    ``usb_latency_timer_ms`` models a USB-serial adapter between the unit and the host (0:
+    none): it passes on full packets of ``usb_packet_bytes`` (an FTDI chip's 62 data bytes)
+    at once and holds the rest until its free-running latency timer fires (16 ms: FTDI's
+    default). A labd transport's request for low latency sets it to 1 ms.
     """
 
     handle: int = 0x0A
@@ -162,10 +167,12 @@ class AuroraEmulatorConfig:
     reset_noise: bytes = b""
     settle_after_reset_s: float = 0.05
     usb: bool = True
+    usb_latency_timer_ms: float = 0.0
+    usb_packet_bytes: int = 62
 
     def __post_init__(self) -> None:
         for name in ("time_scale", "init_s", "pinit_s", "tstart_s", "reset_s",
-                     "settle_after_reset_s"):
+                     "settle_after_reset_s", "usb_latency_timer_ms"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -879,6 +886,11 @@ class AuroraEmulator:
         self._requests: list[tuple[Callable[[], None], threading.Event]] = []
         self._requests_lock = threading.Lock()
         self._stop_listening: Callable[[], None] | None = None
+        self._stop_latency_listening: Callable[[], None] | None = None
+        #: The emulated adapter's latency timer [ms] (0: no adapter); see the config.
+        self.latency_timer_ms = self.device.config.usb_latency_timer_ms
+        self._adapter_out = bytearray()
+        self._adapter_due: float | None = None
 
     @property
     def port(self) -> str:
@@ -975,6 +987,7 @@ class AuroraEmulator:
             self._link.symlink_to(name)
         self._master, self._slave, self._slave_name = master, slave, name
         self._stop_listening = listen_for_breaks(name, self.serial_break)
+        self._stop_latency_listening = listen_for_latency_requests(name, self._low_latency)
 
     def _close_pty(self) -> None:
         master, slave = self._master, self._slave
@@ -982,6 +995,11 @@ class AuroraEmulator:
         if self._stop_listening is not None:
             self._stop_listening()
             self._stop_listening = None
+        if self._stop_latency_listening is not None:
+            self._stop_latency_listening()
+            self._stop_latency_listening = None
+        self._adapter_out.clear()
+        self._adapter_due = None
         if self._link is not None:
             with contextlib.suppress(FileNotFoundError):
                 self._link.unlink()
@@ -999,8 +1017,8 @@ class AuroraEmulator:
         while not self._stop.is_set():
             master = self._master
             watched = [self._wake_r] if master is None else [self._wake_r, master]
-            due = self.device.next_due_s()
-            wait_s = 1.0 if due is None else min(1.0, max(0.0, due - time.monotonic()))
+            dues = [d for d in (self.device.next_due_s(), self._adapter_due) if d is not None]
+            wait_s = min(1.0, max(0.0, min(dues) - time.monotonic())) if dues else 1.0
             readable, _, _ = select.select(watched, [], [], wait_s)
             if self._wake_r in readable:
                 os.read(self._wake_r, 64)
@@ -1017,8 +1035,32 @@ class AuroraEmulator:
                         raise
             self.device.host_baud = self._host_baud()
             reply = self.device.receive(data) if data else self.device.poll()
-            if reply:
-                self._write_all(master, reply)
+            self._through_adapter(master, reply)
+
+    def _low_latency(self) -> float:
+        """A host's request for low latency (any thread): the adapter's timer to 1 ms."""
+        if self.latency_timer_ms > 1:
+            self.latency_timer_ms = 1.0
+        return self.latency_timer_ms
+
+    def _through_adapter(self, master: int, data: bytes) -> None:
+        """Pass ``data`` to the host as the adapter would: full packets now, the rest later."""
+        period_s = self.latency_timer_ms / 1000
+        if period_s <= 0:
+            if data:
+                self._write_all(master, data)
+            return
+        self._adapter_out += data
+        packet = self.device.config.usb_packet_bytes
+        full = len(self._adapter_out) // packet * packet
+        now = time.monotonic()
+        if self._adapter_due is not None and now >= self._adapter_due:
+            full, self._adapter_due = len(self._adapter_out), None  # the timer fired
+        if full:
+            self._write_all(master, bytes(self._adapter_out[:full]))
+            del self._adapter_out[:full]
+        if self._adapter_out and self._adapter_due is None:
+            self._adapter_due = math.ceil(now / period_s) * period_s  # the next timer tick
 
     def _host_baud(self) -> int | None:
         """The speed the host set on its end of the pty (None if unknown)."""

@@ -2,10 +2,12 @@
 
 from labd.hardware._regulator import FULL_SCALE_V, RegulatorCalibration, RegulatorChannel
 from labd.hardware._transport import (
+    LatencyReport,
     SerialTransport,
     TransportError,
     TransportTimeout,
     listen_for_breaks,
+    listen_for_latency_requests,
     open_transport,
 )
 from labd.hardware.aurora import (
@@ -42,6 +44,7 @@ __all__ = [
     "DriverState",
     "HandleStatus",
     "HandleTransform",
+    "LatencyReport",
     "PortStatus",
     "RegulatorCalibration",
     "RegulatorChannel",
@@ -51,5 +54,6 @@ __all__ = [
     "TransportError",
     "TransportTimeout",
     "listen_for_breaks",
+    "listen_for_latency_requests",
     "open_transport",
 ]

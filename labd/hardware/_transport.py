@@ -14,6 +14,8 @@ import contextlib
 import os
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import serial
@@ -45,6 +47,47 @@ def listen_for_breaks(device_path: str, on_break: Callable[[], None]) -> Callabl
                 del _break_listeners[key]
 
     return stop
+
+
+# -- USB-serial latency (an adapter holds a short reply until its latency timer fires) ---------
+_latency_listeners: dict[str, Callable[[], float]] = {}
+#: Where Linux's usb-serial drivers (ftdi_sio) expose the latency timer [ms].
+SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
+LOW_LATENCY_TIMER_MS = 1
+
+
+def listen_for_latency_requests(
+    device_path: str, on_request: Callable[[], float]
+) -> Callable[[], None]:
+    """Call ``on_request`` when a transport of this process asks ``device_path`` for speed.
+
+    For pty emulators that model a USB-serial adapter: ``on_request`` sets the emulated
+    latency timer and returns it [ms]. Returns the function that stops listening.
+    """
+    key = os.path.realpath(device_path)
+    with _break_listeners_lock:
+        _latency_listeners[key] = on_request
+
+    def stop() -> None:
+        with _break_listeners_lock:
+            if _latency_listeners.get(key) is on_request:
+                del _latency_listeners[key]
+
+    return stop
+
+
+@dataclass(frozen=True)
+class LatencyReport:
+    """What asking the port for low latency obtained.
+
+    ``low_latency_mode``: the tty driver took ASYNC_LOW_LATENCY (pyserial's
+    ``set_low_latency_mode``); ``latency_timer_ms``: the USB-serial adapter's latency timer
+    after the request (None: no such timer found); ``detail``: what was tried, in words.
+    """
+
+    low_latency_mode: bool
+    latency_timer_ms: float | None
+    detail: str
 
 
 def _notify_break(url: str) -> None:
@@ -154,6 +197,55 @@ class SerialTransport:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise self._fail(exc) from exc
         self._settings["baudrate"] = baudrate
+
+    async def request_low_latency(self, sysfs: Path = SYSFS_USB_SERIAL) -> LatencyReport:
+        """Ask the tty and the USB-serial adapter to pass bytes on at once; say what it got.
+
+        Sets ASYNC_LOW_LATENCY and, for an adapter with a latency timer in ``sysfs``
+        (FTDI's ftdi_sio: 16 ms by default, which holds every reply shorter than a USB
+        packet), writes 1 ms to it (root or a udev rule is needed). Never raises: what could
+        not be set is reported.
+        """
+        port = self._checked_port()
+        notes: list[str] = []
+        try:
+            await asyncio.to_thread(port.set_low_latency_mode, True)
+            mode = True
+        except (AttributeError, NotImplementedError, ValueError, OSError) as exc:
+            mode = False
+            notes.append(f"low-latency mode refused ({exc})")
+        timer = await asyncio.to_thread(self._set_latency_timer, sysfs, notes)
+        if mode:
+            notes.insert(0, "low-latency mode set")
+        return LatencyReport(mode, timer, "; ".join(notes))
+
+    def _set_latency_timer(self, sysfs: Path, notes: list[str]) -> float | None:
+        device = os.path.realpath(self.url) if "://" not in self.url else ""
+        with _break_listeners_lock:
+            emulated = _latency_listeners.get(device)
+        if emulated is not None:
+            timer = emulated()
+            notes.append(f"emulated adapter's latency timer {timer:g} ms")
+            return timer
+        path = sysfs / os.path.basename(device) / "latency_timer"
+        try:
+            before = int(path.read_text().strip())
+        except (OSError, ValueError):
+            notes.append("no USB-serial latency timer (not an FTDI-style adapter)")
+            return None
+        if before > LOW_LATENCY_TIMER_MS:
+            try:
+                path.write_text(f"{LOW_LATENCY_TIMER_MS}\n")
+            except OSError as exc:
+                notes.append(f"latency timer {before} ms left: cannot write {path} "
+                             f"({exc.strerror}; a udev rule can set it)")
+                return float(before)
+        try:
+            after = int(path.read_text().strip())
+        except (OSError, ValueError):
+            after = before
+        notes.append(f"latency timer {before} -> {after} ms")
+        return float(after)
 
     async def set_rtscts(self, enabled: bool) -> None:
         """Switch RTS/CTS hardware handshaking on or off."""

@@ -477,3 +477,42 @@ async def test_a_handle_of_unknown_status_is_left_out_and_the_others_kept(
     warnings = [r.getMessage() for r in caplog.records if "unknown status" in r.getMessage()]
     assert warnings == ["port handle 0C reports an unknown status 0x08: left out, the other "
                         "handles kept"]  # once, not at every poll
+
+
+async def test_low_latency_is_asked_of_the_adapter_and_reported(pose: PoseBox) -> None:
+    with AuroraEmulator(pose, replace(QUICK, usb_latency_timer_ms=16.0)) as emulator:
+        async with AuroraDriver(await open_transport(emulator.port), FAST) as driver:
+            await driver.first_valid_sample(2.0)
+            assert emulator.latency_timer_ms == 1.0  # FTDI's default 16 ms is gone
+            link = driver.link()
+            assert link["latency_timer_ms"] == 1.0 and link["speed_baud"] == 115200
+            assert link["low_latency_mode"] is False  # a pty has no ASYNC_LOW_LATENCY
+            assert "emulated adapter's latency timer 1 ms" in str(link["latency"])
+
+
+async def test_without_the_request_the_adapter_keeps_its_16_ms(pose: PoseBox) -> None:
+    with AuroraEmulator(pose, replace(QUICK, usb_latency_timer_ms=16.0)) as emulator:
+        settings = replace(FAST, low_latency=False)
+        async with AuroraDriver(await open_transport(emulator.port), settings) as driver:
+            await driver.first_valid_sample(2.0)
+            assert emulator.latency_timer_ms == 16.0 and driver.link()["latency"] is None
+
+
+async def test_a_latency_timer_in_sysfs_is_lowered_and_reported(tmp_path: Path) -> None:
+    master, slave = os.openpty()  # a port with an FTDI-style timer in a stand-in sysfs
+    tty.setraw(slave)
+    try:
+        name = os.ttyname(slave)
+        timer = tmp_path / os.path.basename(name) / "latency_timer"
+        timer.parent.mkdir()
+        timer.write_text("16\n")
+        async with await open_transport(name) as transport:
+            report = await transport.request_low_latency(sysfs=tmp_path)
+        assert timer.read_text().strip() == "1"
+        assert report.latency_timer_ms == 1.0 and "latency timer 16 -> 1 ms" in report.detail
+        async with await open_transport(name) as transport:
+            bare = await transport.request_low_latency(sysfs=tmp_path / "none")
+        assert bare.latency_timer_ms is None and "no USB-serial latency timer" in bare.detail
+    finally:
+        os.close(master)
+        os.close(slave)

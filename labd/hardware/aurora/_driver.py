@@ -40,7 +40,12 @@ from pathlib import Path
 from typing import Literal, TypeVar
 
 from labd.core import ConfigError
-from labd.hardware._transport import SerialTransport, TransportError, TransportTimeout
+from labd.hardware._transport import (
+    LatencyReport,
+    SerialTransport,
+    TransportError,
+    TransportTimeout,
+)
 from labd.hardware.aurora._codec import (
     BX_HEADER_SIZE,
     BX_START,
@@ -156,6 +161,8 @@ class AuroraSettings:
             the unit refuses falls back to the next of :data:`FALLBACK_SPEEDS`.
         hardware_handshake: ask COMM for RTS/CTS handshaking and use it on the port (NDI
             advises it at high speeds; the cable must carry RTS and CTS).
+        low_latency: ask the tty and the USB-serial adapter for low latency whenever the
+            port is opened (:attr:`AuroraDriver.link_latency` says what was obtained).
         reply_format: ``"bx"`` (binary) or ``"tx"`` (text) tracking replies.
         poll_period_s: time between BX/TX requests [s]; half the 25 ms frame period, so a
             new frame is seen within 12.5 ms of being measured.
@@ -175,6 +182,7 @@ class AuroraSettings:
 
     baudrate: int = 115200
     hardware_handshake: bool = False
+    low_latency: bool = True
     reply_format: Literal["bx", "tx"] = "bx"
     poll_period_s: float = 0.0125
     reply_timeout_s: float = 0.5
@@ -311,6 +319,8 @@ class AuroraDriver:
         #: The line speed [baud] and handshake in use since the last start-up.
         self.link_speed: int | None = None
         self.link_handshake = False
+        #: What the request for low latency obtained (None: not asked, or not yet).
+        self.link_latency: LatencyReport | None = None
         self._tracking = False
         self._break_sent_s: float | None = None  # loop time of a break whose RESET is due
         self._reset_seen_s: float | None = None  # loop time the last RESET line arrived
@@ -330,6 +340,18 @@ class AuroraDriver:
         """A snapshot of the counters."""
         return self._stats
 
+    def link(self) -> dict[str, object]:
+        """The link as obtained, for status and reports: speed, handshake, latency, refusals."""
+        latency = self.link_latency
+        return {
+            "speed_baud": self.link_speed,
+            "hardware_handshake": self.link_handshake,
+            "refused_speeds_baud": sorted(self.refused_speeds),
+            "low_latency_mode": None if latency is None else latency.low_latency_mode,
+            "latency_timer_ms": None if latency is None else latency.latency_timer_ms,
+            "latency": None if latency is None else latency.detail,
+        }
+
     @property
     def activity(self) -> str | None:
         """What a slow step is doing now ("resetting the tracker, up to 12 s"), else None."""
@@ -348,6 +370,8 @@ class AuroraDriver:
         try:
             if not self._transport.is_open:
                 await self._reopen()
+            elif self.link_latency is None:
+                await self._ask_low_latency()
             await self._start_up()
         except BaseException:
             self._set_state(DriverState.FAILED)
@@ -941,6 +965,12 @@ class AuroraDriver:
 
     async def _reopen(self) -> None:
         await self._transport_call(self._transport.open())
+        await self._ask_low_latency()
+
+    async def _ask_low_latency(self) -> None:
+        if self.settings.low_latency:
+            self.link_latency = await self._transport_call(self._transport.request_low_latency())
+            log.info("tracker port latency: %s", self.link_latency.detail)
 
     def _set_activity(self, activity: str | None) -> None:
         if activity == self._activity:
