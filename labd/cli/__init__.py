@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from types import ModuleType
 
 from labd.cli import (
+    _bringup,
     _emulate,
     _export,
     _identify,
@@ -23,7 +24,7 @@ from labd.core import version_line
 
 _COMMANDS: tuple[ModuleType, ...] = (
     _serve, _simulate, _emulate, _probe_tracker, _probe_board, _plot, _sweep,
-    _identify, _export, _remote,
+    _identify, _export, _remote, _bringup,
 )
 
 

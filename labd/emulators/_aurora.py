@@ -987,7 +987,8 @@ class AuroraEmulator:
             self._link.symlink_to(name)
         self._master, self._slave, self._slave_name = master, slave, name
         self._stop_listening = listen_for_breaks(name, self.serial_break)
-        self._stop_latency_listening = listen_for_latency_requests(name, self._low_latency)
+        if self.latency_timer_ms > 0:  # an adapter is modelled: it can be asked
+            self._stop_latency_listening = listen_for_latency_requests(name, self._low_latency)
 
     def _close_pty(self) -> None:
         master, slave = self._master, self._slave

@@ -96,6 +96,8 @@ class Bench:
         bending_plane_rad: the plane ``phi`` the planar plant bends in.
         step_s: period of the plant steps [s].
         clock: monotonic time [s], shared with the board emulator.
+        chamber_of_output: the chamber each board output's regulator feeds (a tube
+            swapped on the bench: ``(1, 0, 2)``).
     """
 
     def __init__(
@@ -109,9 +111,13 @@ class Bench:
         bending_plane_rad: float = 0.0,
         step_s: float = 0.005,
         clock: Callable[[], float] = time.monotonic,
+        chamber_of_output: tuple[int, int, int] = (0, 1, 2),
     ) -> None:
         if not (math.isfinite(step_s) and step_s > 0):
             raise ValueError(f"step_s must be positive, got {step_s}")
+        if sorted(chamber_of_output) != [0, 1, 2]:
+            raise ValueError(f"chamber_of_output {chamber_of_output} is not a permutation")
+        self.chamber_of_output = chamber_of_output
         self.plant = plant
         self.board = board
         self.tracker = AuroraEmulator(self.pose, tracker_config, clock=clock)
@@ -185,6 +191,7 @@ class Bench:
             bending_plane_rad=emulator.bending_plane_rad,
             step_s=emulator.plant_step_s,
             clock=clock,
+            chamber_of_output=emulator.chamber_of_output,
         )
 
     @property
@@ -215,7 +222,9 @@ class Bench:
 
     def step(self, dt: float) -> None:
         """Advance the plant ``dt`` seconds under the chambers' current pressures."""
-        pressures = self.board.pressures_bar()
+        outputs = self.board.pressures_bar()
+        pressures = np.zeros(3)
+        pressures[list(self.chamber_of_output)] = outputs  # output k feeds chamber_of_output[k]
         u = planar_moment(pressures, self.moment_per_bar_n_m, self.bending_plane_rad)
         with self._plant_lock:
             try:

@@ -213,6 +213,8 @@ class EmulatorProfile(ConfinedModel):
     ``board``: ``"python"`` (labd's board emulator) or ``"firmware"`` (the board firmware's
     host build, ``make -C firmware host``: firmware in the loop); ``firmware_binary``: that
     build's path (default: the checkout's ``firmware/build/host/labd-board``).
+    ``chamber_of_output``: the chamber each board output's regulator feeds (a bench
+    miswired on purpose, for ``labd bringup`` to catch: ``[1, 0, 2]``).
     """
 
     regulator_lag_s: Positive = 0.05
@@ -226,6 +228,15 @@ class EmulatorProfile(ConfinedModel):
     disturbance: DisturbanceProfile = DisturbanceProfile()
     board: Literal["python", "firmware"] = "python"
     firmware_binary: str | None = None
+    chamber_of_output: tuple[int, int, int] = (0, 1, 2)
+
+    @model_validator(mode="after")
+    def _a_permutation(self) -> Self:
+        if sorted(self.chamber_of_output) != [0, 1, 2]:
+            raise KeyedProblem("chamber_of_output",
+                               f"chamber_of_output {list(self.chamber_of_output)} must list "
+                               "chambers 0, 1 and 2 once each")
+        return self
 
     @model_validator(mode="after")
     def _unit_quaternion(self) -> Self:
