@@ -29,24 +29,19 @@ most once per frame, so polling faster repeats frame numbers as the device does.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import math
 import os
-import select
 import termios
-import threading
 import time
-import tty
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
+from labd.emulators._pty import PtyServer
 from labd.hardware import listen_for_breaks, listen_for_latency_requests
 from labd.hardware.aurora import (
     BX_START,
@@ -849,7 +844,7 @@ _BAUD_OF_TERMIOS: dict[int, int] = {
 }
 
 
-class AuroraEmulator:
+class AuroraEmulator(PtyServer):
     """An :class:`AuroraDevice` served on a pseudo-terminal by one thread.
 
     ``start()`` opens the pty (raw, echo off, before its path is published) and returns the
@@ -865,6 +860,8 @@ class AuroraEmulator:
     replaces whole). Only the server thread touches the pty while it runs; other threads ask it.
     """
 
+    thread_name = "labd-aurora-emulator"
+
     def __init__(
         self,
         pose_source: PoseSource,
@@ -873,77 +870,17 @@ class AuroraEmulator:
         clock: Callable[[], float] = time.monotonic,
         link_path: str | os.PathLike[str] | None = None,
     ) -> None:
+        # The pty opens at 9600, as a USB-serial adapter does (a bare pty: 38400).
+        super().__init__(link_path=link_path, initial_baud=9600)
         self.device = AuroraDevice(
             pose_source, config, clock=clock, latency_clock=time.monotonic
         )
-        self._link = Path(link_path) if link_path is not None else None
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._slave_name = ""
-        self._wake_r, self._wake_w = -1, -1
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._requests: list[tuple[Callable[[], None], threading.Event]] = []
-        self._requests_lock = threading.Lock()
         self._stop_listening: Callable[[], None] | None = None
         self._stop_latency_listening: Callable[[], None] | None = None
         #: The emulated adapter's latency timer [ms] (0: no adapter); see the config.
         self.latency_timer_ms = self.device.config.usb_latency_timer_ms
         self._adapter_out = bytearray()
         self._adapter_due: float | None = None
-
-    @property
-    def port(self) -> str:
-        """The path a client opens: ``link_path`` if given, else the pty slave."""
-        return str(self._link) if self._link is not None else self._slave_name
-
-    @property
-    def slave_name(self) -> str:
-        """The current ``/dev/pts/N`` (changes on :meth:`replug`)."""
-        return self._slave_name
-
-    @property
-    def plugged(self) -> bool:
-        """False between :meth:`unplug` and :meth:`replug`."""
-        return self._master is not None
-
-    def start(self) -> str:
-        """Open the pty and start serving; returns :attr:`port`."""
-        if self._thread is not None:
-            raise RuntimeError("the emulator is already running")
-        self._wake_r, self._wake_w = os.pipe()
-        self._stop.clear()
-        self._open_pty()
-        self._thread = threading.Thread(
-            target=self._serve, name="labd-aurora-emulator", daemon=True
-        )
-        self._thread.start()
-        return self.port
-
-    def stop(self) -> None:
-        """Stop serving, join the thread and close every descriptor; idempotent."""
-        thread, self._thread = self._thread, None
-        if thread is None:
-            return
-        self._stop.set()
-        self._wake()
-        thread.join()
-        self._close_pty()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
-
-    def unplug(self) -> None:
-        """Pull the USB cable: the pty disappears and clients see the port hang up."""
-        self._in_server(self._close_pty)
-
-    def replug(self) -> None:
-        """Plug the cable back in: a fresh pty (new slave name); the unit kept its state."""
-
-        def plug_in() -> None:
-            if self._master is None:
-                self._open_pty()
-
-        self._in_server(plug_in)
 
     def serial_break(self) -> None:
         """A break on the line (what a pty cannot carry): the unit resets (any thread)."""
@@ -960,83 +897,44 @@ class AuroraEmulator:
     def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
-    # -- internals ---------------------------------------------------------------------------
+    @property
+    def host_handshake(self) -> bool | None:
+        """Whether the host set RTS/CTS handshaking on its end of the pty (None: unplugged)."""
+        if self._slave is None:
+            return None
+        try:
+            return bool(termios.tcgetattr(self._slave)[2] & termios.CRTSCTS)
+        except termios.error:
+            return None
 
-    def _in_server(self, action: Callable[[], None]) -> None:
-        if self._thread is None:
-            action()
-            return
-        done = threading.Event()
-        with self._requests_lock:
-            self._requests.append((action, done))
-        self._wake()
-        if not done.wait(5.0):
-            raise RuntimeError("the emulator's server thread did not respond")
+    # -- the server thread's work ------------------------------------------------------------
 
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)  # raw and no echo before anyone can open it (section 14)
-        attrs = termios.tcgetattr(slave)
-        attrs[4] = attrs[5] = termios.B9600  # as a USB-serial adapter opens (a pty: 38400)
-        termios.tcsetattr(slave, termios.TCSANOW, attrs)
-        os.set_blocking(master, False)
-        name = os.ttyname(slave)
-        if self._link is not None:
-            with contextlib.suppress(FileNotFoundError):
-                self._link.unlink()
-            self._link.symlink_to(name)
-        self._master, self._slave, self._slave_name = master, slave, name
-        self._stop_listening = listen_for_breaks(name, self.serial_break)
+    def _plugged_in(self, slave_name: str) -> None:
+        self._stop_listening = listen_for_breaks(slave_name, self.serial_break)
         if self.latency_timer_ms > 0:  # an adapter is modelled: it can be asked
-            self._stop_latency_listening = listen_for_latency_requests(name, self._low_latency)
+            self._stop_latency_listening = listen_for_latency_requests(
+                slave_name, self._low_latency)
 
-    def _close_pty(self) -> None:
-        master, slave = self._master, self._slave
-        self._master = self._slave = None
-        if self._stop_listening is not None:
-            self._stop_listening()
-            self._stop_listening = None
-        if self._stop_latency_listening is not None:
-            self._stop_latency_listening()
-            self._stop_latency_listening = None
+    def _unplugging(self) -> None:
+        for stop in (self._stop_listening, self._stop_latency_listening):
+            if stop is not None:
+                stop()
+        self._stop_listening = self._stop_latency_listening = None
         self._adapter_out.clear()
         self._adapter_due = None
-        if self._link is not None:
-            with contextlib.suppress(FileNotFoundError):
-                self._link.unlink()
-        # Keeping our slave fd open until now kept reads of the master from failing (EIO)
-        # whenever the client closed its end; closing both hangs the client up.
-        for fd in (master, slave):
-            if fd is not None:
-                os.close(fd)
 
-    def _wake(self) -> None:
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
+    def _wait_s(self) -> float:
+        if self._master is None:
+            return 1.0  # unplugged: nothing can go out, so nothing is due
+        dues = [d for d in (self.device.next_due_s(), self._adapter_due) if d is not None]
+        return min(1.0, max(0.0, min(dues) - time.monotonic())) if dues else 1.0
 
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            master = self._master
-            watched = [self._wake_r] if master is None else [self._wake_r, master]
-            dues = [d for d in (self.device.next_due_s(), self._adapter_due) if d is not None]
-            wait_s = min(1.0, max(0.0, min(dues) - time.monotonic())) if dues else 1.0
-            readable, _, _ = select.select(watched, [], [], wait_s)
-            if self._wake_r in readable:
-                os.read(self._wake_r, 64)
-                self._run_requests()
-            master = self._master
-            if master is None:
-                continue
-            data = b""
-            if master in readable:
-                try:
-                    data = os.read(master, 4096)
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.EIO):
-                        raise
-            self.device.host_baud = self._host_baud()
-            reply = self.device.receive(data) if data else self.device.poll()
-            self._through_adapter(master, reply)
+    def _serve_bytes(self, master: int | None, data: bytes) -> None:
+        if master is None:
+            return  # unplugged: replies wait in the device until a host is back
+        self.device.host_baud = self._host_baud()
+        reply = self.device.receive(data) if data else self.device.poll()
+        self._through_adapter(master, reply)
 
     def _low_latency(self) -> float:
         """A host's request for low latency (any thread): the adapter's timer to 1 ms."""
@@ -1072,35 +970,3 @@ class AuroraEmulator:
         except termios.error:
             return None
         return _BAUD_OF_TERMIOS.get(speed)
-
-    @property
-    def host_handshake(self) -> bool | None:
-        """Whether the host set RTS/CTS handshaking on its end of the pty (None: unplugged)."""
-        if self._slave is None:
-            return None
-        try:
-            return bool(termios.tcgetattr(self._slave)[2] & termios.CRTSCTS)
-        except termios.error:
-            return None
-
-    def _run_requests(self) -> None:
-        with self._requests_lock:
-            requests, self._requests = self._requests, []
-        for action, done in requests:
-            try:
-                action()
-            finally:
-                done.set()
-
-    def _write_all(self, fd: int, data: bytes) -> None:
-        # A client that stops reading fills the pty; the device then drops the rest of the
-        # reply (after 1 s) rather than stall, and never waits past stop().
-        view = memoryview(data)
-        deadline = time.monotonic() + 1.0
-        while view and not self._stop.is_set() and time.monotonic() < deadline:
-            try:
-                written = os.write(fd, view)
-            except BlockingIOError:
-                select.select([], [fd], [], 0.05)
-                continue
-            view = view[written:]

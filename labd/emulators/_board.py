@@ -11,19 +11,17 @@ loop is frozen, as the real board's would.
 from __future__ import annotations
 
 import contextlib
-import errno
 import math
 import os
-import select
 import threading
 import time
-import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from labd.emulators._pty import PtyServer
 from labd.hardware import RegulatorCalibration
 from labd.hardware.board import (
     FULL_SCALE_MV,
@@ -338,7 +336,7 @@ class BoardFirmware:
         return encode(message)
 
 
-class BoardEmulator:
+class BoardEmulator(PtyServer):
     """A :class:`BoardFirmware` driving a :class:`RegulatorBank`, served on a pty by one thread.
 
     ``start()`` opens the pty (raw, echo off, before its path is published), boots the
@@ -353,6 +351,8 @@ class BoardEmulator:
         clock: monotonic time [s]; the watchdog and the lag both run on it.
     """
 
+    thread_name = "labd-board-emulator"
+
     def __init__(
         self,
         calibration: RegulatorCalibration | None = None,
@@ -361,6 +361,7 @@ class BoardEmulator:
         monitor_bar_per_v: tuple[float, float, float] = DEFAULT_MONITOR_BAR_PER_V,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        super().__init__()
         self._clock = clock
         self.regulators = RegulatorBank(
             calibration or RegulatorCalibration.nominal(), regulator_lag_s, t0=clock()
@@ -373,61 +374,23 @@ class BoardEmulator:
         )
         #: Set (from the server thread) each time the watchdog vents the board.
         self.watchdog_tripped = threading.Event()
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._slave_name = ""
-        self._lock = threading.Lock()  # the firmware is touched by the server and by callers
-        self._wake_r, self._wake_w = -1, -1
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        # The firmware and the pty are touched by the server thread and by callers
+        # (reboot, inject ...); re-entrant, as a caller holding it may send.
+        self._lock = threading.RLock()
         self._responding = True
-        self._unplug_requested = threading.Event()
-        self._unplugged = threading.Event()
-
-    @property
-    def port(self) -> str:
-        """The pty slave path a client opens (empty before :meth:`start`)."""
-        return self._slave_name
 
     def pressures_bar(self, t: float | None = None) -> Vector:
         """Chamber pressures [bar] now (or at clock time ``t``), shape (3,)."""
         return self.regulators.pressures_bar(self._clock() if t is None else t)
 
-    def start(self) -> str:
-        """Open the pty, boot the board and start serving; returns :attr:`port`."""
-        if self._thread is not None:
-            raise RuntimeError("the board emulator is already running")
-        self._wake_r, self._wake_w = os.pipe()
-        self._stop.clear()
-        self._open_pty()
-        self.reboot()  # power on
-        self._thread = threading.Thread(target=self._serve, name="labd-board-emulator", daemon=True)
-        self._thread.start()
-        return self.port
-
-    def stop(self) -> None:
-        """Stop serving, join the thread, close every descriptor; idempotent."""
-        thread, self._thread = self._thread, None
-        if thread is None:
-            return
-        self._stop.set()
-        self._wake()
-        thread.join()
-        self._close_pty()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
-
     def unplug(self) -> None:
         """Close the pty: a connected client sees its port hang up."""
-        if self._thread is None:
-            self._close_pty()
-            return
-        # Only the server thread reads the master, so only it may close it.
-        self._unplugged.clear()
-        self._unplug_requested.set()
-        self._wake()
-        if not self._unplugged.wait(5.0):
-            raise RuntimeError("the board emulator's server thread did not respond")
+
+        def close() -> None:
+            with self._lock:  # not while a caller's thread is sending
+                self._close_pty()
+
+        self._in_server(close)
 
     def set_leak(self, channel: int, leak_bar: float) -> None:
         """From now on, hold chamber ``channel`` ``leak_bar`` below its command (0: no leak)."""
@@ -469,64 +432,34 @@ class BoardEmulator:
     def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
-    # -- internals ---------------------------------------------------------------------------
+    # -- the server thread's work ------------------------------------------------------------
 
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        os.set_blocking(master, False)
-        self._master, self._slave, self._slave_name = master, slave, os.ttyname(slave)
+    def _on_start(self) -> None:
+        self.reboot()  # power on
 
-    def _close_pty(self) -> None:
-        master, slave = self._master, self._slave
-        self._master = self._slave = None
-        # Our slave fd kept master reads from failing (EIO) whenever the client closed its
-        # end; closing both hangs the client up.
-        for fd in (master, slave):
-            if fd is not None:
-                os.close(fd)
+    def _wait_s(self) -> float:
+        # The firmware's timer: wake exactly at the watchdog's deadline.
+        with self._lock:
+            deadline = self.firmware.watchdog_deadline
+        return 1.0 if deadline is None else min(1.0, max(0.0, deadline - self._clock()))
 
-    def _wake(self) -> None:
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            if self._unplug_requested.is_set():
-                with self._lock:
-                    self._close_pty()
-                self._unplug_requested.clear()
-                self._unplugged.set()
-            with self._lock:
-                master, deadline = self._master, self.firmware.watchdog_deadline
-            # The select timeout is the firmware's timer: wake exactly at the deadline.
-            timeout = 1.0 if deadline is None else min(1.0, max(0.0, deadline - self._clock()))
-            watched = [self._wake_r] if master is None else [self._wake_r, master]
-            readable, _, _ = select.select(watched, [], [], timeout)
-            if self._wake_r in readable:
-                os.read(self._wake_r, 64)
-            data = b""
-            if master is not None and master in readable:
-                try:
-                    data = os.read(master, 4096)
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.EIO):
-                        raise
-            with self._lock:
-                trips_before = self.firmware.counters.watchdog_trips
-                answer = bool(data) and self._responding
-                reply = self.firmware.receive(data) if answer else self.firmware.poll()
-                tripped = self.firmware.counters.watchdog_trips > trips_before
-            if tripped:  # before the report goes out: whoever reads the report sees the flag
-                self.watchdog_tripped.set()
-            if reply:
-                self._send(reply)
+    def _serve_bytes(self, master: int | None, data: bytes) -> None:
+        with self._lock:
+            trips_before = self.firmware.counters.watchdog_trips
+            answer = bool(data) and self._responding
+            reply = self.firmware.receive(data) if answer else self.firmware.poll()
+            tripped = self.firmware.counters.watchdog_trips > trips_before
+        if tripped:  # before the report goes out: whoever reads the report sees the flag
+            self.watchdog_tripped.set()
+        if reply:
+            self._send(reply)
 
     def _send(self, data: bytes) -> None:
         # A host that is not reading fills the pty: the board drops what does not fit, as a
         # USB CDC device does when the host stops polling; it never blocks its watchdog.
-        master = self._master
-        if master is None or not data:
-            return
-        with contextlib.suppress(BlockingIOError, OSError):
-            os.write(master, data)
+        with self._lock:
+            master = self._master
+            if master is None or not data:
+                return
+            with contextlib.suppress(BlockingIOError, OSError):
+                os.write(master, data)
