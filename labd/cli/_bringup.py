@@ -448,7 +448,8 @@ def register(subparsers: Any) -> None:
     """Add the ``bringup`` sub-command."""
     parser = subparsers.add_parser(
         _NAME, help="guided first-day check of a bench: tracker, board, chambers, watchdog",
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="The first-day check of a bench, step by step, with a JSON report.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="\n\n".join(__doc__.split("\n\n")[1:]))
     parser.add_argument("profile", help="hardware profile name or path (emulated or bench)")
     parser.add_argument("--yes", action="store_true",

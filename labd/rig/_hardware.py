@@ -114,6 +114,7 @@ class HardwareRig(Rig):
         self._handle = block.handle
         self.base = register_base_frame(block.quat_wxyz, origin_mm=block.pos_mm or (0.0, 0.0, 0.0))
         log.info("tracker %s, board %s, base frame registered", tracker_url, board_url)
+        log.info("tracker link: %s", self.tracker.link())
 
     async def stop(self) -> None:
         """Vent, stop tracking, close the ports and any in-process emulator."""

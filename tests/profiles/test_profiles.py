@@ -83,6 +83,11 @@ def write(tmp_path: Path, text: str) -> Path:
         ("{ offset_v = 0.10, gain_bar_per_v = 1.0 },\n]",
          "{ offset_v = 0.10, gain_bar_per_v = 0.5 },\n]", "regulators.channels.2"),
         ("[plant]", "[plant]\nunits = \"mm\"", "plant.units"),
+        ("# [[tracker.tool_definitions]]\n# port = 1\n# rom = \"roms/sensor.rom\"",
+         "[[tracker.tool_definitions]]\nport = 1\nrom = \"a.rom\"\n"
+         "[[tracker.tool_definitions]]\nport = 1\nrom = \"b.rom\"",
+         "tracker.tool_definitions.1.port"),
+        ("# hardware_handshake = true", "hardware_handshake = 1", "tracker.hardware_handshake"),
     ],
 )  # fmt: skip
 def test_malformed_profiles_fail_naming_file_and_key(
@@ -95,6 +100,24 @@ def test_malformed_profiles_fail_naming_file_and_key(
     assert failure.value.source == str(path)
     assert failure.value.key == key
     assert str(path) in str(failure.value) and key in str(failure.value)
+
+
+def test_tool_definitions_and_handshake_are_read_from_the_tracker_table(tmp_path: Path) -> None:
+    text = GOOD.replace("# hardware_handshake = true", "hardware_handshake = true").replace(
+        '# [[tracker.tool_definitions]]\n# port = 1\n# rom = "roms/sensor.rom"',
+        '[[tracker.tool_definitions]]\nport = 2\nrom = "roms/sensor.rom"')
+    tracker = load_profile(write(tmp_path, text)).tracker
+    assert tracker is not None and tracker.hardware_handshake
+    assert [(d.port, d.rom) for d in tracker.tool_definitions] == [(2, "roms/sensor.rom")]
+
+
+def test_a_miswiring_of_the_emulated_bench_must_be_a_permutation(tmp_path: Path) -> None:
+    text = REPOSITORY_PROFILES_DIR.joinpath("emulated.toml").read_text(encoding="utf-8")
+    miswired = "[emulator]\nchamber_of_output = [0, 0, 2]\n"
+    path = write(tmp_path, text.replace("[emulator]\n", miswired))
+    with pytest.raises(ProfileError) as failure:
+        load_profile(path)
+    assert failure.value.key == "emulator.chamber_of_output"
 
 
 def test_non_finite_numbers_are_refused(tmp_path: Path) -> None:
