@@ -29,25 +29,20 @@ most once per frame, so polling faster repeats frame numbers as the device does.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import math
 import os
-import select
 import termios
-import threading
 import time
-import tty
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from labd.hardware import listen_for_breaks
+from labd.emulators._pty import PtyServer
+from labd.hardware import listen_for_breaks, listen_for_latency_requests
 from labd.hardware.aurora import (
     BX_START,
     AuroraProtocolError,
@@ -127,9 +122,23 @@ class AuroraEmulatorConfig:
 
     ``first_frames_missing`` / ``first_frames_out_of_volume``: frames after each TSTART in
     which the sensor reads MISSING, then out of volume, while the field settles.
-    ``unprogrammed_tool``: a second tool (handle 0x0B) without a programmed SROM is plugged
-    in; its PINIT fails with ``ERROR13``. ``reset_noise``: bytes the host receives just
-    before ``RESET`` (a break often leaves a NUL in the host's UART).
+    ``unprogrammed_tool``: a second tool (handle 0x0B, port 2) without a programmed SROM is
+    plugged in; its PINIT fails with ``ERROR13`` until a tool definition is written to its
+    handle with PVWR (PHINF option 0020 gives each handle's port). ``reset_noise``: bytes
+    the host receives just before ``RESET`` (a break often leaves a NUL in the host's UART).
+    ``settle_after_reset_s``: after sending ``RESET`` the unit drops what it receives for this
+    long [s], not scaled by ``time_scale``: a host that sends INIT at once loses it (ndicapi
+    waits 100 ms after ``RESET``; how long a unit really needs is not documented).
+
+    COMM refuses (``ERROR06``) the speeds this unit cannot run: 921600 (code 6) unless
+    ``usb`` (the host is on the unit's USB port, not its RS-232 one) and the firmware revision
+    (the last three digits of ``freeze_tag``) is 009 or later; 230400 (code A) before 009;
+    ndicapi's code 7 (1228739), which the Aurora's Guide does not list.
+
+    ``usb_latency_timer_ms`` models a USB-serial adapter between the unit and the host (0:
+    none): it passes on full packets of ``usb_packet_bytes`` (an FTDI chip's 62 data bytes)
+    at once and holds the rest until its free-running latency timer fires (16 ms: FTDI's
+    default). A labd transport's request for low latency sets it to 1 ms.
     """
 
     handle: int = 0x0A
@@ -151,9 +160,14 @@ class AuroraEmulatorConfig:
     first_frames_out_of_volume: int = 0
     unprogrammed_tool: bool = False
     reset_noise: bytes = b""
+    settle_after_reset_s: float = 0.05
+    usb: bool = True
+    usb_latency_timer_ms: float = 0.0
+    usb_packet_bytes: int = 62
 
     def __post_init__(self) -> None:
-        for name in ("time_scale", "init_s", "pinit_s", "tstart_s", "reset_s"):
+        for name in ("time_scale", "init_s", "pinit_s", "tstart_s", "reset_s",
+                     "settle_after_reset_s", "usb_latency_timer_ms"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -167,10 +181,12 @@ class _Mode(Enum):
 @dataclass
 class _Handle:
     number: int
+    port: int
     has_srom: bool = True
     allocated: bool = False
     flags: HandleFlags = field(default_factory=lambda: HandleFlags(0))
     ever_enabled: bool = False
+    virtual_srom: bytearray = field(default_factory=bytearray)
 
 
 @dataclass
@@ -184,6 +200,7 @@ class DeviceCounters:
     resets: int = 0
     garbled_in: int = 0
     garbled_out: int = 0
+    dropped_while_settling: int = 0
 
 
 #: COMM baud codes and the speeds they select (Guide p.16-17; 7 is ndicapi's 1228739).
@@ -223,8 +240,10 @@ class AuroraDevice:
     unplugged and reports DISABLED), ``sensor_srom_programmed`` (False: the sensor's tool,
     when next initialised, has no SROM: ``ERROR13``), ``responsive`` (False: a hung device
     that reads commands and never answers; a break still resets it) and ``warn_on`` (command
-    name to a warning code the unit answers ``WARNINGxx`` with instead of ``OKAY``) and
-    ``prefix_reply`` (command name to bytes sent just before its reply: a late line).
+    name to a warning code the unit answers ``WARNINGxx`` with instead of ``OKAY``),
+    ``prefix_reply`` (command name to bytes sent just before its reply: a late line) and
+    ``extra_bx_blocks`` (raw handle blocks, ``handle, status, payload``, sent first in every
+    BX reply: a block of a status labd does not know).
     """
 
     def __init__(
@@ -246,6 +265,7 @@ class AuroraDevice:
         self.responsive = True
         self.warn_on: dict[str, int] = {}
         self.prefix_reply: dict[str, bytes] = {}
+        self.extra_bx_blocks: list[bytes] = []
         self.host_baud: int | None = None
         self._garble_bx_starts = 0
         self._bx_rest_after_s = 0.0
@@ -255,6 +275,7 @@ class AuroraDevice:
         self._outbox: list[_Reply] = []
         self._busy_until = -math.inf
         self._deaf_until = -math.inf
+        self._settle_until = -math.inf
         self._clear_state()
 
     # -- state ---------------------------------------------------------------------------------
@@ -264,9 +285,10 @@ class AuroraDevice:
         self._mode = _Mode.SETUP
         self._initialised = False
         self.baud = 9600
-        self._handles = [_Handle(self.config.handle)]
+        self.handshake = False
+        self._handles = [_Handle(self.config.handle, port=1)]
         if self.config.unprogrammed_tool:
-            self._handles.append(_Handle(self.config.handle + 1, has_srom=False))
+            self._handles.append(_Handle(self.config.handle + 1, port=2, has_srom=False))
         self._epoch_s = self._clock()
         self._frame_offset = 0
         self._tracking_since_tick = 0
@@ -291,7 +313,13 @@ class AuroraDevice:
         done = now + self._scaled(self.config.reset_s)
         self._deaf_until = self._busy_until = done
         self.responsive = True  # every processor restarts, a hung one too
-        self._outbox.append(_Reply(done, self.config.reset_noise + encode_reply("RESET")))
+
+        def settle() -> None:
+            self._settle_until = self._latency_clock() + self.config.settle_after_reset_s
+
+        self._outbox.append(
+            _Reply(done, self.config.reset_noise + encode_reply("RESET"), settle)
+        )
 
     @property
     def baud_code(self) -> str:
@@ -305,8 +333,9 @@ class AuroraDevice:
 
     @property
     def resetting(self) -> bool:
-        """True from a break or power-on until ``RESET`` is sent."""
-        return self._latency_clock() < self._deaf_until
+        """True from a break or power-on until the unit listens again (``RESET`` + settling)."""
+        now = self._latency_clock()
+        return now < self._deaf_until or now < self._settle_until
 
     def corrupt_replies(self, count: int = 1) -> None:
         """Flip one bit in each of the next ``count`` replies, as line noise would."""
@@ -341,7 +370,9 @@ class AuroraDevice:
     def receive(self, data: bytes) -> bytes:
         """Take bytes from the host; return what is due now (replies to quick commands)."""
         now = self._latency_clock()
-        if now >= self._deaf_until:
+        if now < self._settle_until:
+            self.counters.dropped_while_settling += len(data)
+        elif now >= self._deaf_until:
             if self.host_baud is not None and self.host_baud != self.baud:
                 self.counters.garbled_in += len(data)
                 data = garble(data)  # sent at another speed: noise, never a CR
@@ -435,12 +466,25 @@ class AuroraDevice:
             return encode_error_reply(0x07)
         if params[0] not in BAUD_OF_CODE or any(c not in "012" for c in params[1:]):
             return encode_error_reply(0x23)
+        if not self._can_run(params[0]):
+            return encode_error_reply(0x06)
         baud = BAUD_OF_CODE[params[0]]
+        handshake = params[4] == "1"
 
         def switch() -> None:
             self.baud = baud
+            self.handshake = handshake
 
         return encode_reply("OKAY"), 0.0, switch  # OKAY at the old speed, then the switch
+
+    def _can_run(self, code: str) -> bool:
+        revision = self.config.freeze_tag[-3:]
+        recent = revision.isdigit() and int(revision) >= 9
+        if code == "6":
+            return self.config.usb and recent
+        if code == "A":
+            return recent
+        return code != "7"
 
     def _apirev(self, command: Command) -> bytes:
         return encode_reply(self.config.api_revision)
@@ -526,13 +570,48 @@ class AuroraDevice:
             return encode_error_reply(0x0D)
         if handle.flags & HandleFlags.INITIALISED:
             return encode_reply("OKAY")  # already read: scikit-surgerynditracker asks twice
-        programmed = handle.has_srom and (
+        programmed = any(handle.virtual_srom) or (handle.has_srom and (
             handle is not self._handles[0] or self.sensor_srom_programmed
-        )
+        ))
         if not programmed:
             return encode_error_reply(0x13), self.config.pinit_s, None
         handle.flags |= HandleFlags.INITIALISED
         return encode_reply("OKAY"), self.config.pinit_s, None
+
+    def _phinf(self, command: Command) -> bytes:
+        if refused := self._setup_only():
+            return refused
+        handle = self._parse_handle(command.params)
+        if isinstance(handle, bytes):
+            return handle
+        if command.params[2:].strip() != "0020":
+            return encode_error_reply(0x23)  # only the port location is emulated
+        if not handle.flags & HandleFlags.OCCUPIED:
+            return encode_reply("UNOCCUPIED")
+        # device number, system 1 (Aurora), 0 (wired), port (1-based), channel 00
+        return encode_reply(f"{0:08d}10{handle.port:02d}00")
+
+    def _pvwr(self, command: Command) -> bytes:
+        if refused := self._setup_only():
+            return refused
+        handle = self._parse_handle(command.params)
+        if isinstance(handle, bytes):
+            return handle
+        try:
+            address = int(command.params[2:6], 16)
+            data = bytes.fromhex(command.params[6:])
+        except ValueError:
+            return encode_error_reply(0x23)
+        if len(command.params) != 6 + 128 or address % 64 or address > 0x07C0:
+            return encode_error_reply(0x23)
+        srom = handle.virtual_srom
+        srom.extend(bytes(max(0, address + 64 - len(srom))))
+        srom[address:address + 64] = data
+        return encode_reply("OKAY")
+
+    def tool_definition(self, port: int) -> bytes:
+        """What PVWR wrote to the handle of ``port`` (empty if nothing)."""
+        return next((bytes(h.virtual_srom) for h in self._handles if h.port == port), b"")
 
     def _pena(self, command: Command) -> bytes:
         if refused := self._setup_only():
@@ -564,7 +643,7 @@ class AuroraDevice:
         if isinstance(handle, bytes):
             return handle
         index = self._handles.index(handle)
-        self._handles[index] = _Handle(handle.number, has_srom=handle.has_srom)
+        self._handles[index] = _Handle(handle.number, handle.port, has_srom=handle.has_srom)
         return encode_reply("OKAY")
 
     def _tstart(self, command: Command) -> _Answer | bytes:
@@ -595,7 +674,8 @@ class AuroraDevice:
     def _bx(self, command: Command) -> bytes | _Answer:
         if not self.config.supports_bx:
             return encode_error_reply(0x01)
-        reply = self._tracking_reply(command, encode_bx_reply)
+        blocks = tuple(self.extra_bx_blocks)
+        reply = self._tracking_reply(command, lambda frame: encode_bx_reply(frame, blocks))
         if self._garble_bx_starts <= 0 or not reply.startswith(BX_START):
             return reply
         self._garble_bx_starts -= 1
@@ -744,6 +824,8 @@ class AuroraDevice:
         "GET": _get,
         "PHSR": _phsr,
         "PINIT": _pinit,
+        "PHINF": _phinf,
+        "PVWR": _pvwr,
         "PENA": _pena,
         "PDIS": _pdis,
         "PHF": _phf,
@@ -762,7 +844,7 @@ _BAUD_OF_TERMIOS: dict[int, int] = {
 }
 
 
-class AuroraEmulator:
+class AuroraEmulator(PtyServer):
     """An :class:`AuroraDevice` served on a pseudo-terminal by one thread.
 
     ``start()`` opens the pty (raw, echo off, before its path is published) and returns the
@@ -778,6 +860,8 @@ class AuroraEmulator:
     replaces whole). Only the server thread touches the pty while it runs; other threads ask it.
     """
 
+    thread_name = "labd-aurora-emulator"
+
     def __init__(
         self,
         pose_source: PoseSource,
@@ -786,72 +870,17 @@ class AuroraEmulator:
         clock: Callable[[], float] = time.monotonic,
         link_path: str | os.PathLike[str] | None = None,
     ) -> None:
+        # The pty opens at 9600, as a USB-serial adapter does (a bare pty: 38400).
+        super().__init__(link_path=link_path, initial_baud=9600)
         self.device = AuroraDevice(
             pose_source, config, clock=clock, latency_clock=time.monotonic
         )
-        self._link = Path(link_path) if link_path is not None else None
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._slave_name = ""
-        self._wake_r, self._wake_w = -1, -1
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._requests: list[tuple[Callable[[], None], threading.Event]] = []
-        self._requests_lock = threading.Lock()
         self._stop_listening: Callable[[], None] | None = None
-
-    @property
-    def port(self) -> str:
-        """The path a client opens: ``link_path`` if given, else the pty slave."""
-        return str(self._link) if self._link is not None else self._slave_name
-
-    @property
-    def slave_name(self) -> str:
-        """The current ``/dev/pts/N`` (changes on :meth:`replug`)."""
-        return self._slave_name
-
-    @property
-    def plugged(self) -> bool:
-        """False between :meth:`unplug` and :meth:`replug`."""
-        return self._master is not None
-
-    def start(self) -> str:
-        """Open the pty and start serving; returns :attr:`port`."""
-        if self._thread is not None:
-            raise RuntimeError("the emulator is already running")
-        self._wake_r, self._wake_w = os.pipe()
-        self._stop.clear()
-        self._open_pty()
-        self._thread = threading.Thread(
-            target=self._serve, name="labd-aurora-emulator", daemon=True
-        )
-        self._thread.start()
-        return self.port
-
-    def stop(self) -> None:
-        """Stop serving, join the thread and close every descriptor; idempotent."""
-        thread, self._thread = self._thread, None
-        if thread is None:
-            return
-        self._stop.set()
-        self._wake()
-        thread.join()
-        self._close_pty()
-        os.close(self._wake_r)
-        os.close(self._wake_w)
-
-    def unplug(self) -> None:
-        """Pull the USB cable: the pty disappears and clients see the port hang up."""
-        self._in_server(self._close_pty)
-
-    def replug(self) -> None:
-        """Plug the cable back in: a fresh pty (new slave name); the unit kept its state."""
-
-        def plug_in() -> None:
-            if self._master is None:
-                self._open_pty()
-
-        self._in_server(plug_in)
+        self._stop_latency_listening: Callable[[], None] | None = None
+        #: The emulated adapter's latency timer [ms] (0: no adapter); see the config.
+        self.latency_timer_ms = self.device.config.usb_latency_timer_ms
+        self._adapter_out = bytearray()
+        self._adapter_due: float | None = None
 
     def serial_break(self) -> None:
         """A break on the line (what a pty cannot carry): the unit resets (any thread)."""
@@ -868,77 +897,69 @@ class AuroraEmulator:
     def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
-    # -- internals ---------------------------------------------------------------------------
+    @property
+    def host_handshake(self) -> bool | None:
+        """Whether the host set RTS/CTS handshaking on its end of the pty (None: unplugged)."""
+        if self._slave is None:
+            return None
+        try:
+            return bool(termios.tcgetattr(self._slave)[2] & termios.CRTSCTS)
+        except termios.error:
+            return None
 
-    def _in_server(self, action: Callable[[], None]) -> None:
-        if self._thread is None:
-            action()
+    # -- the server thread's work ------------------------------------------------------------
+
+    def _plugged_in(self, slave_name: str) -> None:
+        self._stop_listening = listen_for_breaks(slave_name, self.serial_break)
+        if self.latency_timer_ms > 0:  # an adapter is modelled: it can be asked
+            self._stop_latency_listening = listen_for_latency_requests(
+                slave_name, self._low_latency)
+
+    def _unplugging(self) -> None:
+        for stop in (self._stop_listening, self._stop_latency_listening):
+            if stop is not None:
+                stop()
+        self._stop_listening = self._stop_latency_listening = None
+        self._adapter_out.clear()
+        self._adapter_due = None
+
+    def _wait_s(self) -> float:
+        if self._master is None:
+            return 1.0  # unplugged: nothing can go out, so nothing is due
+        dues = [d for d in (self.device.next_due_s(), self._adapter_due) if d is not None]
+        return min(1.0, max(0.0, min(dues) - time.monotonic())) if dues else 1.0
+
+    def _serve_bytes(self, master: int | None, data: bytes) -> None:
+        if master is None:
+            return  # unplugged: replies wait in the device until a host is back
+        self.device.host_baud = self._host_baud()
+        reply = self.device.receive(data) if data else self.device.poll()
+        self._through_adapter(master, reply)
+
+    def _low_latency(self) -> float:
+        """A host's request for low latency (any thread): the adapter's timer to 1 ms."""
+        if self.latency_timer_ms > 1:
+            self.latency_timer_ms = 1.0
+        return self.latency_timer_ms
+
+    def _through_adapter(self, master: int, data: bytes) -> None:
+        """Pass ``data`` to the host as the adapter would: full packets now, the rest later."""
+        period_s = self.latency_timer_ms / 1000
+        if period_s <= 0:
+            if data:
+                self._write_all(master, data)
             return
-        done = threading.Event()
-        with self._requests_lock:
-            self._requests.append((action, done))
-        self._wake()
-        if not done.wait(5.0):
-            raise RuntimeError("the emulator's server thread did not respond")
-
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)  # raw and no echo before anyone can open it (section 14)
-        attrs = termios.tcgetattr(slave)
-        attrs[4] = attrs[5] = termios.B9600  # as a USB-serial adapter opens (a pty: 38400)
-        termios.tcsetattr(slave, termios.TCSANOW, attrs)
-        os.set_blocking(master, False)
-        name = os.ttyname(slave)
-        if self._link is not None:
-            with contextlib.suppress(FileNotFoundError):
-                self._link.unlink()
-            self._link.symlink_to(name)
-        self._master, self._slave, self._slave_name = master, slave, name
-        self._stop_listening = listen_for_breaks(name, self.serial_break)
-
-    def _close_pty(self) -> None:
-        master, slave = self._master, self._slave
-        self._master = self._slave = None
-        if self._stop_listening is not None:
-            self._stop_listening()
-            self._stop_listening = None
-        if self._link is not None:
-            with contextlib.suppress(FileNotFoundError):
-                self._link.unlink()
-        # Keeping our slave fd open until now kept reads of the master from failing (EIO)
-        # whenever the client closed its end; closing both hangs the client up.
-        for fd in (master, slave):
-            if fd is not None:
-                os.close(fd)
-
-    def _wake(self) -> None:
-        with contextlib.suppress(OSError):
-            os.write(self._wake_w, b"x")
-
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            master = self._master
-            watched = [self._wake_r] if master is None else [self._wake_r, master]
-            due = self.device.next_due_s()
-            wait_s = 1.0 if due is None else min(1.0, max(0.0, due - time.monotonic()))
-            readable, _, _ = select.select(watched, [], [], wait_s)
-            if self._wake_r in readable:
-                os.read(self._wake_r, 64)
-                self._run_requests()
-            master = self._master
-            if master is None:
-                continue
-            data = b""
-            if master in readable:
-                try:
-                    data = os.read(master, 4096)
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.EIO):
-                        raise
-            self.device.host_baud = self._host_baud()
-            reply = self.device.receive(data) if data else self.device.poll()
-            if reply:
-                self._write_all(master, reply)
+        self._adapter_out += data
+        packet = self.device.config.usb_packet_bytes
+        full = len(self._adapter_out) // packet * packet
+        now = time.monotonic()
+        if self._adapter_due is not None and now >= self._adapter_due:
+            full, self._adapter_due = len(self._adapter_out), None  # the timer fired
+        if full:
+            self._write_all(master, bytes(self._adapter_out[:full]))
+            del self._adapter_out[:full]
+        if self._adapter_out and self._adapter_due is None:
+            self._adapter_due = math.ceil(now / period_s) * period_s  # the next timer tick
 
     def _host_baud(self) -> int | None:
         """The speed the host set on its end of the pty (None if unknown)."""
@@ -949,25 +970,3 @@ class AuroraEmulator:
         except termios.error:
             return None
         return _BAUD_OF_TERMIOS.get(speed)
-
-    def _run_requests(self) -> None:
-        with self._requests_lock:
-            requests, self._requests = self._requests, []
-        for action, done in requests:
-            try:
-                action()
-            finally:
-                done.set()
-
-    def _write_all(self, fd: int, data: bytes) -> None:
-        # A client that stops reading fills the pty; the device then drops the rest of the
-        # reply (after 1 s) rather than stall, and never waits past stop().
-        view = memoryview(data)
-        deadline = time.monotonic() + 1.0
-        while view and not self._stop.is_set() and time.monotonic() < deadline:
-            try:
-                written = os.write(fd, view)
-            except BlockingIOError:
-                select.select([], [fd], [], 0.05)
-                continue
-            view = view[written:]
