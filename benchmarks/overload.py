@@ -78,7 +78,7 @@ def post_raw(port: int, path: str) -> tuple[float, bytes]:
 
 
 def probe(base: str, data_dir: str, seconds: float) -> None:
-    from labd.daemon._control import control_socket_path, send_estop
+    from labd.daemon.channel import control_socket_path, send_estop
 
     socket_path = control_socket_path(Path(data_dir))
     try:  # the time measured is then the daemon's, not this prober's wait for a core

@@ -24,7 +24,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from labd.cli._plot import _resolve, default_data_dir
-from labd.daemon import RunNotFound, read_events, read_samples
+from labd.runs import RunNotFound, read_events, read_samples
 
 TICK_TOPIC = "/labd/tick"
 EVENT_TOPIC = "/labd/events"

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from labd.daemon import EmptyRun, RunNotFound, RunRecorder, render_run_figures
+from labd.runs import EmptyRun, RunNotFound, RunRecorder, render_run_figures
 
 
 def register(subparsers: Any) -> None:

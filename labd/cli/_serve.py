@@ -56,7 +56,7 @@ def register(subparsers: Any) -> None:
 
 def _serve(args: argparse.Namespace) -> int:
     from labd.daemon import Settings
-    from labd.daemon._processes import supervise
+    from labd.daemon.supervisor import supervise
 
     try:
         settings = Settings.from_environment(profile=args.profile, host=args.host,
@@ -79,7 +79,7 @@ def _estop(args: argparse.Namespace) -> int:
         from labd.cli._remote import remote_estop
 
         return remote_estop(args.url or os.environ["LABD_URL"])
-    from labd.daemon._control import control_socket_path, send_estop
+    from labd.daemon.channel import control_socket_path, send_estop
 
     data_dir = args.data_dir or Path(os.environ.get("LABD_DATA_DIR", "") or Path.cwd() / "data")
     path = control_socket_path(data_dir)

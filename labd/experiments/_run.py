@@ -17,11 +17,12 @@ import numpy as np
 import numpy.typing as npt
 
 from labd.core import ScenarioError
-from labd.daemon import Daemon, State
+from labd.daemon.control import Daemon
 from labd.experiments._files import Experiment
 from labd.model import Disturbance
 from labd.profiles import EmulatorProfile, Profile, load_profile
 from labd.rig import SimRig, build_rig
+from labd.runs import State
 
 Array = npt.NDArray[np.float64]
 

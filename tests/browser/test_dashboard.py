@@ -16,7 +16,7 @@ from browser_support import TOKEN, VIEWPORT, Daemon, Requests, wait_until
 from playwright.sync_api import BrowserContext, Page, expect
 from screenshots import screenshot_dir
 
-from labd.daemon._control import ask_control, control_socket_path
+from labd.daemon.channel import ask_control, control_socket_path
 
 pytestmark = pytest.mark.timeout(30)
 

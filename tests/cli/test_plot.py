@@ -10,9 +10,7 @@ from pathlib import Path
 import pytest
 
 from labd.cli import _plot
-from labd.daemon import RunRecorder, render_run_figures
-from labd.daemon._figures import _event_time
-from labd.daemon._snapshot import Snapshot, State
+from labd.runs import RunRecorder, Snapshot, State, event_time, render_run_figures
 
 
 def plot(*args: str) -> int:
@@ -97,10 +95,10 @@ def test_a_bench_run_without_joint_angles_has_one_panel_less(tmp_path: Path) -> 
 
 def test_events_are_placed_where_they_act() -> None:
     t0 = 10.0
-    assert _event_time({"t": 11.0, "kind": "setpoint"}, t0) == pytest.approx(1.0)
+    assert event_time({"t": 11.0, "kind": "setpoint"}, t0) == pytest.approx(1.0)
     disturbance = {"t": 11.5, "kind": "disturbance", "detail": {"onset_s": 0.5}}
-    assert _event_time(disturbance, t0) == pytest.approx(2.0)
-    assert _event_time({"t": None, "kind": "arm"}, t0) is None
+    assert event_time(disturbance, t0) == pytest.approx(2.0)
+    assert event_time({"t": None, "kind": "arm"}, t0) is None
 
 
 @pytest.mark.parametrize(

@@ -12,7 +12,7 @@ from labd.control import (
     proposition_2_bound,
     proposition_3_bound,
 )
-from labd.daemon import Daemon
+from labd.daemon.control import Daemon
 from labd.profiles import load_profile
 from labd.rig import build_rig
 from labd.scenarios import load_scenario, paper_scenarios_dir

@@ -7,7 +7,8 @@ from collections.abc import AsyncIterator
 import httpx
 import pytest
 
-from labd.daemon import Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -27,7 +28,7 @@ WRITES = [
 @pytest.fixture
 async def api(tmp_path) -> AsyncIterator[httpx.AsyncClient]:
     settings = Settings(token=TOKEN, data_dir=tmp_path, viz=False)
-    app = create_app(settings)
+    app = in_process_app(settings)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as client:

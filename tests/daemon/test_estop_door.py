@@ -9,7 +9,8 @@ from typing import Any
 
 import pytest
 
-from labd.daemon._estop_door import MAX_CONNECTIONS, EstopDoor
+from labd.daemon.control import ESTOP_DOOR_BACKLOG as MAX_CONNECTIONS
+from labd.daemon.control import EstopDoor
 
 
 class Vents:

@@ -13,8 +13,9 @@ from clocks import VirtualClock
 
 from labd.control import CompactController
 from labd.core import Measurement, Reference
-from labd.daemon import DEFAULT_CONTROLLER, Daemon, Settings, State, create_app
-from labd.daemon._controllers import ControllerRejected
+from labd.daemon import Settings, State
+from labd.daemon.control import DEFAULT_CONTROLLER, ControllerRejected, Daemon
+from labd.daemon.testing import in_process_app
 from labd.model import Disturbance
 from labd.profiles import load_profile
 from labd.rig import SimRig, build_rig
@@ -110,7 +111,7 @@ def test_bad_settings_are_refused_and_change_nothing(kind, gains, settings, fiel
 
 
 async def test_the_rest_api_sets_and_reports_the_setting_and_refuses_a_bad_one(tmp_path) -> None:
-    app = create_app(Settings(token=TOKEN, data_dir=tmp_path, viz=False))
+    app = in_process_app(Settings(token=TOKEN, data_dir=tmp_path, viz=False))
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as api:

@@ -11,8 +11,14 @@ from clocks import VirtualClock
 
 from labd.control import ControlOutput, PIDController
 from labd.core import Measurement, Reference
-from labd.daemon import DEFAULT_CONTROLLER, Daemon, Snapshot, State, TransitionRefused
-from labd.daemon._controllers import ControllerRejected, build_controller
+from labd.daemon import Snapshot, State
+from labd.daemon.control import (
+    DEFAULT_CONTROLLER,
+    ControllerRejected,
+    Daemon,
+    TransitionRefused,
+    build_controller,
+)
 from labd.profiles import load_profile
 from labd.rig import RigSample, SimRig, build_rig
 

@@ -17,10 +17,17 @@ from typing import Any
 
 import pytest
 
-import labd.daemon._recorder as recorder_module
+import labd.runs._recorder as recorder_module
 from labd import __version__
-from labd.daemon import RecordingError, RunNotFound, RunRecorder, read_events, read_samples
-from labd.daemon._snapshot import Snapshot, State
+from labd.runs import (
+    RecordingError,
+    RunNotFound,
+    RunRecorder,
+    Snapshot,
+    State,
+    read_events,
+    read_samples,
+)
 
 
 def snapshot(tick: int, **changes: Any) -> Snapshot:
@@ -241,8 +248,7 @@ def test_a_folder_without_exit_json_is_an_interrupted_run(tmp_path: Path) -> Non
 CHILD = """
 import sys, time
 from pathlib import Path
-from labd.daemon import RunRecorder
-from labd.daemon._snapshot import Snapshot, State
+from labd.runs import RunRecorder, Snapshot, State
 
 rec = RunRecorder(Path(sys.argv[1]))
 print(rec.start({"profile": "sim"}).id, flush=True)

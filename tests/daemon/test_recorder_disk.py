@@ -22,10 +22,16 @@ from typing import Any
 
 import pytest
 
-from labd.daemon import RecordingFailure, RunRecorder, read_samples
-from labd.daemon._lock import DataDirLock, DataDirLocked
-from labd.daemon._recorder import RecordingUnavailable
-from labd.daemon._snapshot import Snapshot, State
+from labd.runs import (
+    DataDirLock,
+    DataDirLocked,
+    RecordingFailure,
+    RecordingUnavailable,
+    RunRecorder,
+    Snapshot,
+    State,
+    read_samples,
+)
 
 FLUSH_S = 0.05
 
@@ -289,7 +295,7 @@ def test_a_replaced_run_folder_is_noticed(tmp_path: Path) -> None:
 HOLDER = """
 import sys, time
 from pathlib import Path
-from labd.daemon import RunRecorder
+from labd.runs import RunRecorder
 rec = RunRecorder(Path(sys.argv[1]), exclusive=True)
 print("locked", flush=True)
 sys.stdin.read()

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from clocks import VirtualClock
 
-from labd.daemon import Daemon, SetpointRefused, Snapshot, State
-from labd.daemon._controllers import ControllerRejected
+from labd.daemon import Snapshot, State
+from labd.daemon.control import ControllerRejected, Daemon, SetpointRefused
 from labd.model import Disturbance
 from labd.profiles import load_profile
 from labd.rig import SimRig, build_rig

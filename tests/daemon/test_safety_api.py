@@ -16,7 +16,9 @@ import httpx
 import pytest
 from served import LABD, TOKEN, Served, free_port
 
-from labd.daemon import DataDirLocked, Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
+from labd.runs import DataDirLocked
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -24,7 +26,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 @pytest.fixture
 async def api(tmp_path: Path) -> AsyncIterator[httpx.AsyncClient]:
     settings = Settings(token=TOKEN, data_dir=tmp_path / "data", viz=False)
-    app = create_app(settings)
+    app = in_process_app(settings)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as client:
@@ -118,9 +120,9 @@ async def test_positive_feedback_gains_get_422_and_saturation_shows_in_the_statu
 
 async def test_a_second_daemon_on_the_same_folder_does_not_start(tmp_path: Path) -> None:
     settings = Settings(token=TOKEN, data_dir=tmp_path, viz=False)
-    first = create_app(settings)
+    first = in_process_app(settings)
     async with first.router.lifespan_context(first):
-        second = create_app(settings)
+        second = in_process_app(settings)
         with pytest.raises(DataDirLocked, match="in use by pid"):
             async with second.router.lifespan_context(second):
                 pass

@@ -3,7 +3,7 @@
 import gc
 import weakref
 
-from labd.daemon._timing import SlackCollector
+from labd.daemon.control import SlackCollector
 
 
 class _Node:

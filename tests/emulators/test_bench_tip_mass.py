@@ -11,7 +11,8 @@ from typing import Any
 import httpx
 import pytest
 
-from labd.daemon import Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
 from labd.emulators import BenchProcess
 from labd.profiles import load_profile
 
@@ -41,7 +42,7 @@ async def test_the_bench_process_takes_a_disturbance_and_refuses_a_bad_one() -> 
 @pytest.fixture
 async def emulated(tmp_path: Path) -> AsyncIterator[httpx.AsyncClient]:
     settings = Settings(token=TOKEN, data_dir=tmp_path, viz=False, profile="emulated")
-    app = create_app(settings)
+    app = in_process_app(settings)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as client:

@@ -14,7 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # serv
 from boards import make_board
 from faultlab import TOKEN, FaultBench, Lab, PoseGate, TickLog, TrackerClock
 
-from labd.daemon import Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
 from labd.emulators import AuroraEmulator, Bench
 from labd.hardware import RegulatorCalibration
 from labd.profiles import load_profile
@@ -54,10 +55,10 @@ def fault_bench(tmp_path: Path, board_kind: str) -> Iterator[FaultBench]:
 @pytest.fixture
 async def lab(fault_bench: FaultBench, tmp_path: Path) -> AsyncIterator[Lab]:
     settings = Settings(token=TOKEN, data_dir=tmp_path / "data", viz=False)
-    app = create_app(settings, load_profile(fault_bench.profile_path))
+    app = in_process_app(settings, load_profile(fault_bench.profile_path))
     async with app.router.lifespan_context(app):
-        ticks = TickLog(app.state.daemon.rig.read)
-        app.state.daemon.subscribers.append(ticks)
+        ticks = TickLog(app.state.port.daemon.rig.read)
+        app.state.port.daemon.subscribers.append(ticks)
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as api:
             yield Lab(api, app, fault_bench, ticks)

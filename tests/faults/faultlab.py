@@ -172,7 +172,7 @@ class Lab:
 
     @property
     def daemon(self) -> Any:
-        return self.app.state.daemon
+        return self.app.state.port.daemon
 
     def now(self) -> float:
         """The daemon's time, as in snapshots (``Snapshot.t``)."""

@@ -14,7 +14,7 @@ from pathlib import Path
 from faultlab import SLACK_S, WATCHDOG_S, FaultBench
 from served import Served
 
-from labd.daemon import read_events, read_samples
+from labd.runs import read_events, read_samples
 
 
 def wait_until(condition: Callable[[], bool], timeout_s: float, what: str) -> float:

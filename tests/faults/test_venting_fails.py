@@ -9,7 +9,8 @@ from typing import cast
 
 from clocks import VirtualClock
 
-from labd.daemon import Daemon, State
+from labd.daemon import State
+from labd.daemon.control import Daemon
 from labd.profiles import load_profile
 from labd.rig import VENTED, Actuation, SimRig, build_rig
 

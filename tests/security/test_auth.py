@@ -24,7 +24,8 @@ from fastapi.routing import APIRoute
 from processes import descendants
 from served import LABD, TOKEN, Served, free_port
 
-from labd.daemon import Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
 
 SECRET = "s3cret-token-0123456789abcdef"
 UNGATED_WRITES = {("POST", "/api/estop")}
@@ -66,7 +67,7 @@ BAD = bad_credentials(SECRET)
 
 
 def app_routes() -> list[APIRoute]:
-    app = create_app(Settings(token=SECRET, viz=False))
+    app = in_process_app(Settings(token=SECRET, viz=False))
     return [r for r in app.routes if isinstance(r, APIRoute)]
 
 
@@ -95,7 +96,7 @@ def token_check(route: APIRoute) -> Callable[..., Any] | None:
 
 @pytest.fixture
 async def api(tmp_path: Path) -> AsyncIterator[httpx.AsyncClient]:
-    app = create_app(Settings(token=SECRET, data_dir=tmp_path, viz=False))
+    app = in_process_app(Settings(token=SECRET, data_dir=tmp_path, viz=False))
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as client:

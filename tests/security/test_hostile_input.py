@@ -23,8 +23,9 @@ from urllib.parse import quote
 import httpx
 import pytest
 
-from labd.daemon import Settings, create_app
-from labd.daemon._messages import MAX_METADATA_DEPTH
+from labd.daemon import Settings
+from labd.daemon.channel import MAX_METADATA_DEPTH
+from labd.daemon.testing import in_process_app
 
 TOKEN = "files-token"
 SECRET = "the content of a file outside every run"
@@ -34,7 +35,7 @@ SECRET = "the content of a file outside every run"
 async def api(tmp_path: Path) -> AsyncIterator[tuple[httpx.AsyncClient, list[str]]]:
     """The app with two finished runs in ``tmp_path/data``, and a secret file beside it."""
     (tmp_path / "secret.txt").write_text(SECRET)
-    app = create_app(Settings(token=TOKEN, data_dir=tmp_path / "data", viz=False))
+    app = in_process_app(Settings(token=TOKEN, data_dir=tmp_path / "data", viz=False))
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost",

@@ -15,14 +15,15 @@ from typing import Any
 import httpx
 import pytest
 
-from labd.daemon import Settings, create_app
+from labd.daemon import Settings
+from labd.daemon.testing import in_process_app
 
 TOKEN = "disturbance-token"
 
 
 @pytest.fixture
 async def api(tmp_path: Path) -> AsyncIterator[httpx.AsyncClient]:
-    app = create_app(Settings(token=TOKEN, data_dir=tmp_path, viz=False))
+    app = in_process_app(Settings(token=TOKEN, data_dir=tmp_path, viz=False))
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://localhost",

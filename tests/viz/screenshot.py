@@ -14,8 +14,8 @@ from pathlib import Path
 
 from playwright.sync_api import sync_playwright
 
-from labd.daemon._snapshot import Snapshot, State
 from labd.model import Chain
+from labd.runs import Snapshot, State
 from labd.viz import VizServer
 
 CHROMIUM = "/usr/bin/chromium"

@@ -23,8 +23,8 @@ import pytest
 import viser
 from _viser_client import PAPER, SceneClient, close, rotate_z
 
-from labd.daemon._snapshot import Snapshot, State
 from labd.model import Disturbance, attainable_equilibrium, joint_positions
+from labd.runs import Snapshot, State
 from labd.viz import VizPortInUse, VizServer, mean_estimate_equilibrium
 
 pytestmark = pytest.mark.timeout(10)

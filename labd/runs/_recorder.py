@@ -56,9 +56,9 @@ from typing import Any
 
 from labd import __version__
 from labd.core import LabdError, build_commit
-from labd.daemon._lock import DataDirLock
-from labd.daemon._run_index import append_to_index, entry_of, reconcile_index
-from labd.daemon._snapshot import Snapshot
+from labd.runs._index import append_to_index, entry_of, reconcile_index
+from labd.runs._lock import DataDirLock
+from labd.runs._snapshot import Snapshot
 
 log = logging.getLogger("labd.recorder")
 

@@ -1,15 +1,13 @@
 """The API process's application: REST under /api, telemetry under /ws, the dashboard at /.
 
-``create_app(settings, profile, control_socket=PATH)`` serves a control process that runs
-elsewhere (``labd serve``). Without ``control_socket`` the lifespan runs the control side in
-this process, behind the same socket and messages (tests, and embedding in a script): only
-``labd serve`` keeps the loop out of reach of the web server's work.
+``create_app(settings, port)`` serves the control side that ``port`` reaches: the control
+process over its socket in ``labd serve`` (:class:`ControlLink`), or one run in the same
+process by ``labd.daemon.testing`` (tests, and embedding in a script).
 
 Everything a client can make this process hold is bounded: HTTP connections and the time they
 may stay silent (``_guard.py``), body size, run metadata, WebSocket clients, figure children.
 File work runs in threads, never on the event loop's thread.
 """
-
 
 import asyncio
 import contextlib
@@ -33,17 +31,20 @@ from starlette.websockets import WebSocketDisconnect
 
 from labd import __version__
 from labd.core import shipped_data_dir
-from labd.daemon._control import ControlService, control_socket_path
-from labd.daemon._figure_jobs import FigureJobs
-from labd.daemon._guard import BodyLimit, HostAllowList
-from labd.daemon._link import ControlLink, ControlRefused, ControlUnavailable
-from labd.daemon._messages import ControllerUpdate, DisturbanceUpdate, RunStart, SetpointUpdate
-from labd.daemon._recorder import RunNotFound, RunRecorder
-from labd.daemon._run_index import RunIndexReader
 from labd.daemon._settings import Settings
-from labd.daemon._snapshot import Snapshot, State
+from labd.daemon.api._figure_jobs import FigureJobs
+from labd.daemon.api._guard import BodyLimit, HostAllowList
+from labd.daemon.api._link import ControlRefused, ControlUnavailable
+from labd.daemon.channel import (
+    ControllerUpdate,
+    ControlPort,
+    DisturbanceUpdate,
+    RunStart,
+    SetpointUpdate,
+)
 from labd.model import Chain, DisturbanceKind
 from labd.profiles import Profile, load_profile
+from labd.runs import RunIndexReader, RunNotFound, RunRecorder, Snapshot, State
 from labd.viz import VizServer, VizUnavailable
 
 log = logging.getLogger("labd.api")
@@ -156,13 +157,12 @@ def _quiet_resource_errors(loop: asyncio.AbstractEventLoop) -> None:
     loop.set_exception_handler(handler)
 
 
-def create_app(settings: Settings, profile: Profile | None = None, *,
-               control_socket: Path | None = None,
+def create_app(settings: Settings, port: ControlPort, profile: Profile | None = None, *,
                on_ready: Callable[[dict[str, Any]], None] | None = None) -> FastAPI:
-    """The API for ``settings`` (``profile`` overrides ``settings.profile``).
+    """The API for ``settings``, reaching the control side through ``port``.
 
-    ``control_socket``: the control process's socket; ``None`` runs the control side in this
-    process. ``on_ready`` is called with ``{"viz_url": ...}`` once the lifespan has started.
+    ``profile`` overrides ``settings.profile``. ``on_ready`` is called with
+    ``{"viz_url": ...}`` once the lifespan has started.
     """
     profile = profile if profile is not None else load_profile(settings.profile)
     bearer = HTTPBearer(auto_error=False)
@@ -187,25 +187,12 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        service: ControlService | None = None
         _quiet_resource_errors(asyncio.get_running_loop())
-        app.state.daemon = None
         app.state.viz_url = None
-        socket_path = control_socket
-        if socket_path is None:
-            socket_path = control_socket_path(settings.data_dir)
-            service = ControlService(settings, profile, socket_path=socket_path)
-            await service.open()
-            if settings.realtime:
-                service.go_realtime()
-            service.start_loop()
-            app.state.daemon = service.daemon
-        link = ControlLink(socket_path, on_snapshot=hub.publish, name=f"api-{os.getpid()}")
-        app.state.link = link
         figure_task = asyncio.create_task(figures.run(), name="labd-figures")
         viz: VizServer | None = None
         try:
-            await link.start(timeout_s=60.0)  # the control process may be starting too
+            await port.start(hub.publish, timeout_s=60.0)  # the control may be starting too
             if settings.viz:
                 # On the bench only the tip is measured: the shape comes from (21) with the
                 # estimate, read as the paper's experiments' disturbance, a tip mass.
@@ -234,9 +221,7 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
             if viz is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.to_thread(viz.stop)  # the 3D view's stop can take seconds
-            await link.close()
-            if service is not None:
-                await service.close()
+            await port.close()
 
     # fastapi-offline serves Swagger UI and ReDoc from the package, not a CDN: the lab's
     # machine may have no internet, and the dashboard's pages fetch nothing from outside.
@@ -245,6 +230,7 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
                          "manipulators. Writes need `Authorization: Bearer <token>`; e-stop "
                          "does not.")
     app.state.hub = hub
+    app.state.port = port
     app.state.figures = figures
     app.state.index = index
 
@@ -257,13 +243,13 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
         summary = "; ".join(f"{e['field'] or 'body'}: {e['message']}" for e in errors)
         return JSONResponse(status_code=422, content={"detail": summary, "errors": errors})
 
-    def link_of(request: Request) -> ControlLink:
-        link: ControlLink = request.app.state.link
+    def link_of(request: Request) -> ControlPort:
+        link: ControlPort = request.app.state.port
         return link
 
-    LinkDep = Annotated[ControlLink, Depends(link_of)]
+    LinkDep = Annotated[ControlPort, Depends(link_of)]
 
-    async def ask(link: ControlLink, op: str, args: dict[str, Any] | None = None,
+    async def ask(link: ControlPort, op: str, args: dict[str, Any] | None = None,
                   client: str | None = None) -> Any:
         try:
             return await link.request(op, args, client)
@@ -371,7 +357,7 @@ def create_app(settings: Settings, profile: Profile | None = None, *,
 def _add_run_routes(app: FastAPI, token_dep: Any, link_dep: Any, ask: Any,
                     reader: RunRecorder, index: RunIndexReader, figures: FigureJobs) -> None:
 
-    def recording_id(link: ControlLink) -> str | None:
+    def recording_id(link: ControlPort) -> str | None:
         status = link.status or {}
         recording = status.get("recording")
         return recording.get("id") if isinstance(recording, dict) else None

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import LabdError
-from labd.daemon._messages import SNAPSHOT_PREFIX
+from labd.daemon.channel import SNAPSHOT_PREFIX
 
 __all__ = ["ControlLink", "ControlRefused", "ControlUnavailable"]
 
@@ -44,17 +44,14 @@ class ControlRefused(LabdError, RuntimeError):
 
 
 class ControlLink:
-    """Connects to ``socket_path``, keeps the newest status and snapshot, forwards snapshots.
+    """The socket's :class:`~labd.daemon.channel.ControlPort` (``labd serve``).
 
-    ``on_snapshot(text, message)`` gets every tick's telemetry message, verbatim and parsed;
-    it must not block.
+    Connects to ``socket_path``, keeps the newest status and snapshot, forwards snapshots.
     """
 
-    def __init__(self, socket_path: Path, *,
-                 on_snapshot: Callable[[str, dict[str, Any]], None] | None = None,
-                 name: str = "api") -> None:
+    def __init__(self, socket_path: Path, *, name: str = "api") -> None:
         self.socket_path = socket_path
-        self.on_snapshot = on_snapshot
+        self.on_snapshot: Callable[[str, dict[str, Any]], None] | None = None
         self.name = name
         self.status: dict[str, Any] | None = None
         self.snapshot: dict[str, Any] | None = None
@@ -67,8 +64,14 @@ class ControlLink:
         self._ids = itertools.count(1)
         self._task: asyncio.Task[None] | None = None
 
-    async def start(self, timeout_s: float = 10.0) -> None:
-        """Connect (retrying until ``timeout_s``) and keep the link up from then on."""
+    async def start(self, on_snapshot: Callable[[str, dict[str, Any]], None] | None = None, *,
+                    timeout_s: float = 10.0) -> None:
+        """Connect (retrying until ``timeout_s``) and keep the link up from then on.
+
+        ``on_snapshot(text, message)`` gets every tick's telemetry message, verbatim and
+        parsed; it must not block.
+        """
+        self.on_snapshot = on_snapshot
         self._task = asyncio.create_task(self._run(), name="labd-control-link")
         try:
             await asyncio.wait_for(self.connected.wait(), timeout_s)

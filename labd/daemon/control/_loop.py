@@ -22,15 +22,14 @@ import numpy as np
 
 from labd.control import Controller, ControlOutput
 from labd.core import Measurement, MeasurementError, Reference
-from labd.daemon._controllers import (
+from labd.daemon.control._laws import (
     LoopModel,
     OpenLoopPressures,
     build_controller,
     open_loop_warnings,
     stability_warnings,
 )
-from labd.daemon._snapshot import Snapshot, State
-from labd.daemon._timing import RollingStats
+from labd.daemon.control._timing import RollingStats
 from labd.model import (
     Chain,
     ChamberLimits,
@@ -42,6 +41,7 @@ from labd.model import (
 )
 from labd.profiles import Profile, max_moment_n_m
 from labd.rig import VENTED, Actuation, Rig, RigSample
+from labd.runs._snapshot import Snapshot, State
 
 log = logging.getLogger("labd.daemon")
 

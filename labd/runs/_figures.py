@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import LabdError
-from labd.daemon._recorder import RunNotFound, read_events, read_samples
+from labd.runs._recorder import RunNotFound, read_events, read_samples
 
-__all__ = ["EmptyRun", "render_run_figures"]
+__all__ = ["EmptyRun", "event_time", "render_run_figures"]
 
 _ESTIMATE_LABEL = {
     "d0": "disturbance estimate d0~",
@@ -159,7 +159,7 @@ def _draw(
 
     labelled: set[str] = set()
     for event in events:
-        x = _event_time(event, t0)
+        x = event_time(event, t0)
         if x is None or not t[0] <= x <= t[-1]:
             continue
         kind = str(event.get("kind"))
@@ -180,7 +180,7 @@ def _draw(
     os.replace(tmp, path)
 
 
-def _event_time(event: dict[str, Any], t0: float) -> float | None:
+def event_time(event: dict[str, Any], t0: float) -> float | None:
     """When an event takes effect, on the plot's axis; a disturbance acts ``onset_s`` later."""
     t = event.get("t")
     if not isinstance(t, int | float) or isinstance(t, bool):

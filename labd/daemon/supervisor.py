@@ -1,11 +1,9 @@
-"""The processes of ``labd serve``: a supervisor, the control process and the API process.
+"""``labd serve``'s supervisor: it starts the control and API processes and restarts them.
 
-``labd serve`` (the supervisor) starts ``python -m labd.daemon control``, waits for it to say
-it is ready, then ``python -m labd.daemon api``, and prints the banner only when both are up.
-Each child reads its configuration (settings, token included) as one JSON line on stdin, so
-nothing secret shows in ``ps``, and answers one JSON line on stdout: ``{"ready": {...}}`` or
-``{"error": "..."}``. A child ends when its stdin closes, on SIGTERM, or when the supervisor
-dies (``PR_SET_PDEATHSIG``): a killed ``labd serve`` leaves no process behind, and the board's
+The supervisor starts ``python -m labd.daemon control``, waits for it to say it is ready, then
+``python -m labd.daemon api``, and prints the banner only when both are up (``_child.py`` has
+what each child reads and answers). A child also ends when the supervisor dies
+(``PR_SET_PDEATHSIG``): a killed ``labd serve`` leaves no process behind, and the board's
 watchdog vents.
 
 Policies (README, "What happens when"):
@@ -25,25 +23,19 @@ import asyncio
 import contextlib
 import ctypes
 import ctypes.util
-import gc
 import json
-import logging
-import os
 import signal
-import socket
 import sys
 import time
 from collections import deque
-from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 from labd.core import LabdError
 from labd.daemon._settings import Settings
+from labd.daemon.channel import control_socket_path
 from labd.profiles import load_profile
 
-__all__ = ["ChildFailed", "run_api_process", "run_control_process", "supervise"]
-
-log = logging.getLogger("labd.serve")
+__all__ = ["ChildFailed", "describe_exit", "supervise"]
 
 MAX_RESTARTS = 5
 RESTART_WINDOW_S = 60.0
@@ -62,11 +54,6 @@ def _die_with_parent() -> None:  # in the child, between fork and exec
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
-def _emit(message: dict[str, Any], out: TextIO) -> None:
-    out.write(json.dumps(message) + "\n")
-    out.flush()
-
-
 def describe_exit(code: int | None) -> str:
     """A child's exit status in words."""
     if code is None:
@@ -77,196 +64,6 @@ def describe_exit(code: int | None) -> str:
         except ValueError:
             return f"killed by signal {-code}"
     return f"exit code {code}"
-
-
-# -- the children ------------------------------------------------------------------------------
-
-
-def _read_config() -> dict[str, Any]:
-    line = sys.stdin.buffer.readline()
-    config: dict[str, Any] = json.loads(line)
-    return config
-
-
-def _watch_stdin(loop: asyncio.AbstractEventLoop, stop: asyncio.Event) -> None:
-    fd = sys.stdin.fileno()
-
-    def readable() -> None:
-        try:
-            data = os.read(fd, 4096)
-        except OSError:
-            data = b""
-        if not data:
-            loop.remove_reader(fd)
-            stop.set()
-
-    loop.add_reader(fd, readable)
-
-
-def run_control_process() -> int:
-    """``python -m labd.daemon control``: the loop, the rig, the recorder, the socket."""
-    from labd.daemon._control import ControlService
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
-    config = _read_config()
-    settings = Settings.from_json(config["settings"])
-    out = sys.stdout
-
-    async def main() -> int:
-        loop = asyncio.get_running_loop()
-        stop = asyncio.Event()
-        loop.add_signal_handler(signal.SIGTERM, stop.set)
-        _watch_stdin(loop, stop)
-        try:
-            profile = load_profile(config["profile"])
-            service = ControlService(settings, profile, socket_path=Path(config["socket"]),
-                                     restart_note=config.get("restart_note"))
-            await service.open()
-        except Exception as exc:  # one line for the supervisor; the log has the rest
-            log.debug("control start failed", exc_info=True)
-            _emit({"error": _one_line(exc)}, out)
-            return 1
-        # Everything built so far lives as long as the process: keep it out of the cyclic
-        # collector's full passes, which otherwise pause the loop for tens of milliseconds.
-        gc.collect()
-        gc.freeze()
-        if settings.realtime:
-            service.go_realtime()
-        service.start_loop()
-        door = service.estop_door
-        _emit({"ready": {"pid": os.getpid(), "socket": str(service.socket_path),
-                         "realtime": service.realtime,
-                         "estop_port": door.port if door is not None else None}}, out)
-        try:
-            await stop.wait()
-        finally:
-            await service.close()
-        return 0
-
-    return asyncio.run(main())
-
-
-def run_api_process() -> int:
-    """``python -m labd.daemon api``: uvicorn with the app, served to the control process."""
-    import uvicorn
-
-    from labd.daemon._app import create_app
-    from labd.daemon._guard import ConnectionGuard, connection_cap
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    config = _read_config()
-    settings = Settings.from_json(config["settings"])
-    out = sys.stdout
-    _raise_open_files_limit()
-    try:
-        profile = load_profile(config["profile"])
-        listener = bind_listener(settings.host, settings.port)
-    except (LabdError, OSError) as exc:
-        _emit({"error": _one_line(exc)}, out)
-        return 1
-    startup = _StartupErrors()
-    logging.getLogger("uvicorn.error").addFilter(startup)
-
-    def ready(info: dict[str, Any]) -> None:
-        startup.done = True
-        _emit({"ready": {"pid": os.getpid(), **info}}, out)
-
-    app = create_app(settings, profile, control_socket=Path(config["socket"]), on_ready=ready)
-    from labd.daemon._app import MAX_WEBSOCKETS
-
-    guard = ConnectionGuard(connection_cap(256, MAX_WEBSOCKETS))
-    app.state.guard = guard
-    # No permessage-deflate: compressing the same telemetry once per client cost more than
-    # the rest of the fan-out, for messages of a few hundred bytes.
-    # backlog is also how many connections asyncio accepts per turn of the loop (uvicorn's
-    # 2048 let a flood take every file descriptor before the guard could close any).
-    server_config = uvicorn.Config(app, log_level="warning", ws_ping_interval=20.0,
-                                   ws_per_message_deflate=False, timeout_keep_alive=5,
-                                   http=guard.protocol_class(), lifespan="on", backlog=64)
-    server = uvicorn.Server(server_config)
-
-    async def serve_until_exit() -> None:
-        with contextlib.suppress(SystemExit):  # uvicorn's way of saying start-up failed
-            await server.serve(sockets=[listener])
-
-    async def serve() -> None:
-        task = asyncio.create_task(serve_until_exit())
-        while not server.started and not task.done():
-            await asyncio.sleep(0.05)
-        # Not once a shutdown has begun (labd serve ending it at start-up: its control process
-        # refused): uvicorn closes the socket then, and listen() would raise EBADF.
-        if server.started and not server.should_exit:
-            # A long queue in the kernel (asyncio re-listened with the per-turn 64): in a
-            # flood, a new connection waits its turn instead of losing its SYN for a second.
-            listener.listen(1024)
-        await task
-
-    asyncio.run(serve())
-    if not startup.done:
-        _emit({"error": startup.reason or "the API did not start"}, out)
-        return 1
-    return 0
-
-
-class _StartupErrors(logging.Filter):
-    """Keeps uvicorn's start-up traceback out of the terminal; the supervisor prints one line."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.done = False
-        self.reason: str | None = None
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if self.done:
-            return True
-        message = record.getMessage()
-        if "Traceback" in message:
-            last = [line for line in message.strip().splitlines() if line.strip()][-1]
-            self.reason = self.reason or last.strip()
-            log.debug("API start failed: %s", message)
-            return False
-        return "startup failed" not in message
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text
-
-
-def bind_listener(host: str, port: int, option: str = "--port",
-                  backlog: int = 128) -> socket.socket:
-    """A listening TCP socket on ``host:port`` (0 picks a free port); in-use said in words."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    if family == socket.AF_INET6:
-        sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0 if host == "::" else 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        if exc.errno == 98:  # EADDRINUSE
-            raise OSError(exc.errno, f"port {port} on {host} is in use "
-                          f"(another labd serve? choose one with {option})") from exc
-        raise OSError(exc.errno, f"cannot listen on {host}:{port}: {exc.strerror}") from exc
-    sock.listen(backlog)
-    sock.set_inheritable(True)
-    return sock
-
-
-def _raise_open_files_limit() -> None:
-    import resource
-
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    wanted = hard if hard != resource.RLIM_INFINITY else 65536
-    if soft != resource.RLIM_INFINITY and soft < wanted:
-        with contextlib.suppress(ValueError, OSError):
-            resource.setrlimit(resource.RLIMIT_NOFILE, (min(wanted, 65536), hard))
-
-
-# -- the supervisor ----------------------------------------------------------------------------
 
 
 class _Child:
@@ -341,8 +138,6 @@ def _url(host: str, port: int) -> str:
 
 async def supervise(settings: Settings, profile_source: str) -> int:
     """Run ``labd serve``'s two processes until SIGINT or SIGTERM; returns the exit code."""
-    from labd.daemon._control import control_socket_path
-
     profile = load_profile(profile_source)  # refused here, in words, before anything starts
     socket_path = control_socket_path(settings.data_dir)
     base = {"settings": settings.to_json(), "profile": profile_source,

@@ -17,7 +17,6 @@ import contextlib
 import json
 import logging
 import os
-import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,11 +34,9 @@ from labd.core import (
     raise_thread_priority,
     unlock_memory,
 )
-from labd.daemon._controllers import ControllerRejected
-from labd.daemon._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
-from labd.daemon._estop_door import EstopDoor
-from labd.daemon._loop import Daemon, SetpointRefused, TransitionRefused
-from labd.daemon._messages import (
+from labd.daemon._child import bind_listener
+from labd.daemon._settings import Settings
+from labd.daemon.channel import (
     MAX_REQUEST_BYTES,
     OPS,
     ControllerUpdate,
@@ -47,16 +44,17 @@ from labd.daemon._messages import (
     RunStart,
     SetpointUpdate,
 )
-from labd.daemon._processes import bind_listener
-from labd.daemon._recorder import RecordingError, RunRecorder
-from labd.daemon._settings import Settings
-from labd.daemon._snapshot import Snapshot, finite_json
-from labd.daemon._timing import SlackCollector
+from labd.daemon.control._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
+from labd.daemon.control._estop_door import EstopDoor
+from labd.daemon.control._laws import ControllerRejected
+from labd.daemon.control._loop import Daemon, SetpointRefused, TransitionRefused
+from labd.daemon.control._timing import SlackCollector
 from labd.model import Disturbance
 from labd.profiles import Profile
 from labd.rig import SimRig, build_rig
+from labd.runs import RecordingError, RunRecorder, Snapshot, finite_json
 
-__all__ = ["ControlService", "ControlSocketBusy", "control_socket_path", "send_estop"]
+__all__ = ["ControlService", "ControlSocketBusy"]
 
 log = logging.getLogger("labd.control")
 
@@ -71,22 +69,6 @@ STATUS_PERIOD_S = 0.2
 
 class ControlSocketBusy(RuntimeError):
     """Another control process answers on this data folder's socket."""
-
-
-def control_socket_path(data_dir: Path) -> Path:
-    """Where the control process of ``data_dir`` listens (``labd estop`` looks there too).
-
-    ``<data_dir>/control.sock``, or a short path under the temporary folder when that one is
-    longer than a Unix socket's address allows (108 bytes).
-    """
-    path = Path(data_dir).absolute() / "control.sock"
-    if len(os.fsencode(path)) < 100:
-        return path
-    import hashlib
-    import tempfile
-
-    digest = hashlib.sha256(os.fsencode(path)).hexdigest()[:16]
-    return Path(tempfile.gettempdir()) / f"labd-{os.getuid()}-{digest}.sock"
 
 
 @dataclass(eq=False)
@@ -552,29 +534,3 @@ def controller_json(daemon: Daemon) -> dict[str, Any]:
     """The active law, its gains and its stability warnings."""
     return {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
             "settings": daemon.controller.settings(), "warnings": daemon.warnings}
-
-
-def ask_control(socket_path: Path, op: str, client: str | None = None,
-                timeout_s: float = 2.0) -> dict[str, Any]:
-    """One request through the control socket, without asyncio or HTTP; returns the reply.
-
-    Raises ``OSError`` when no control process listens there.
-    """
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
-        sock.settimeout(timeout_s)
-        sock.connect(str(socket_path))
-        sock.sendall(json.dumps({"id": 1, "op": op, "client": client}).encode() + b"\n")
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = sock.recv(65536)
-            if not chunk:
-                raise ConnectionError("the control process closed the link")
-            data += chunk
-            # Snapshots are sent only to subscribed links: the first line is the reply.
-    reply: dict[str, Any] = json.loads(data.split(b"\n", 1)[0])
-    return reply
-
-
-def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[str, Any]:
-    """E-stop through the control socket (``labd estop``); returns the reply."""
-    return ask_control(socket_path, "estop", client, timeout_s)

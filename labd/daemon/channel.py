@@ -16,9 +16,14 @@ The control channel (a Unix domain socket, ``control.sock``) carries one JSON ob
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
-from typing import Annotated, Any, Literal
+import os
+import socket
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -27,10 +32,14 @@ __all__ = [
     "MAX_REQUEST_BYTES",
     "OPS",
     "SNAPSHOT_PREFIX",
+    "ControlPort",
     "ControllerUpdate",
     "DisturbanceUpdate",
     "RunStart",
     "SetpointUpdate",
+    "ask_control",
+    "control_socket_path",
+    "send_estop",
 ]
 
 #: The user's run metadata as JSON, at most: it is written into every run's metadata.json
@@ -132,3 +141,82 @@ def _require_utf8(value: Any) -> None:
         json.dumps(value, ensure_ascii=False).encode()
     except UnicodeEncodeError as exc:
         raise ValueError("holds a lone surrogate (\\ud800-\\udfff), which is not text") from exc
+
+
+def control_socket_path(data_dir: Path) -> Path:
+    """Where the control process of ``data_dir`` listens (``labd estop`` looks there too).
+
+    ``<data_dir>/control.sock``, or a short path under the temporary folder when that one is
+    longer than a Unix socket's address allows (108 bytes).
+    """
+    path = Path(data_dir).absolute() / "control.sock"
+    if len(os.fsencode(path)) < 100:
+        return path
+    import hashlib
+    import tempfile
+
+    digest = hashlib.sha256(os.fsencode(path)).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"labd-{os.getuid()}-{digest}.sock"
+
+
+def ask_control(socket_path: Path, op: str, client: str | None = None,
+                timeout_s: float = 2.0) -> dict[str, Any]:
+    """One request through the control socket, without asyncio or HTTP; returns the reply.
+
+    Raises ``OSError`` when no control process listens there.
+    """
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout_s)
+        sock.connect(str(socket_path))
+        sock.sendall(json.dumps({"id": 1, "op": op, "client": client}).encode() + b"\n")
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("the control process closed the link")
+            data += chunk
+            # Snapshots are sent only to subscribed links: the first line is the reply.
+    reply: dict[str, Any] = json.loads(data.split(b"\n", 1)[0])
+    return reply
+
+
+def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[str, Any]:
+    """E-stop through the control socket (``labd estop``); returns the reply."""
+    return ask_control(socket_path, "estop", client, timeout_s)
+
+
+class ControlPort(Protocol):
+    """How the API process reaches the control side: requests out; status and telemetry in.
+
+    :class:`labd.daemon.api.ControlLink` is the socket's port (``labd serve``);
+    :class:`labd.daemon.testing.InProcessControl` runs the control side in the same process.
+    """
+
+    @property
+    def connected(self) -> asyncio.Event:
+        """Set while requests can be sent."""
+
+    @property
+    def connects(self) -> int:
+        """How many times the port has (re)connected to a control side."""
+
+    @property
+    def status(self) -> dict[str, Any] | None:
+        """The newest status the control side sent (``None`` before the first)."""
+
+    async def start(self, on_snapshot: Callable[[str, dict[str, Any]], None] | None = None, *,
+                    timeout_s: float = 10.0) -> None:
+        """Connect; then every tick's telemetry goes to ``on_snapshot(text, message)``."""
+
+    async def close(self) -> None:
+        """Disconnect (and stop a control side the port runs itself)."""
+
+    async def request(self, op: str, args: dict[str, Any] | None = None,
+                      client: str | None = None, timeout_s: float = 10.0) -> Any:
+        """One request's result; raises ``ControlRefused`` or ``ControlUnavailable``."""
+
+    def merged_status(self) -> dict[str, Any] | None:
+        """The newest status, with state and measurement from a newer snapshot if any."""
+
+    def unavailable_reason(self) -> str:
+        """Why requests fail now, in words."""
