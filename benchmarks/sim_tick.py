@@ -66,8 +66,7 @@ def main() -> None:
     args = parser.parse_args()
     profile = load_profile("sim")
     p = profile.plant
-    chain = Chain.paper(p.joints, length=p.length_m, mass=p.mass_kg,
-                        stiffness=p.stiffness_n_m_per_rad, damping=p.damping_n_m_s_per_rad)
+    chain = Chain.of_plant(p)
     period = 1.0 / profile.loop.rate_hz
     c = profile.actuation.moment_per_bar_n_m
     lag = profile.emulator.regulator_lag_s

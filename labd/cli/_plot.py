@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from labd.runs import EmptyRun, RunNotFound, RunRecorder, render_run_figures
+from labd.runs import EmptyRun, RunFolders, RunNotFound, render_run_figures
 
 
 def register(subparsers: Any) -> None:
@@ -51,7 +51,7 @@ def _resolve(run: str, data_dir: Path) -> Path:
     if candidate.is_dir():
         return candidate
     try:
-        return RunRecorder(data_dir).run_dir(run)
+        return RunFolders(data_dir).run_dir(run)
     except RunNotFound:
         if os.sep in run or run.startswith("."):
             raise RunNotFound(f"no run folder {run}") from None

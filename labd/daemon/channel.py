@@ -1,8 +1,11 @@
-"""The typed messages of the daemon: REST bodies, and the control channel's framing.
+"""The channel between the API and the control process: its messages, and how they are framed.
 
-The API process validates each HTTP body with these models; the control process validates the
-same models again when a request reaches it over the channel (the channel is local, but the
-control process trusts nothing it did not check itself).
+Everything that crosses it is here, once: the request bodies (also the REST bodies), the
+requests as one union on ``op`` (:data:`Request`), the replies, the status and telemetry
+envelopes, their encoding and decoding, and :class:`ControlPort`, how the API reaches a control
+side. The API process validates each HTTP body with these models; the control process decodes
+every line again (the channel is local, but the control process trusts nothing it did not check
+itself).
 
 The control channel (a Unix domain socket, ``control.sock``) carries one JSON object a line:
 
@@ -11,7 +14,7 @@ The control channel (a Unix domain socket, ``control.sock``) carries one JSON ob
 - control -> API: a reply ``{"reply": 7, "ok": true, "result": {...}, "status": {...}}`` or
   ``{"reply": 7, "ok": false, "error": {"status": 409, "detail": "..."}}``; a status
   ``{"status": {...}}`` five times a second; and, to a subscribed link, every tick's snapshot
-  ``{"snapshot": <the telemetry message, verbatim>}``.
+  ``{"snapshot": <the telemetry message>}``, which the API forwards as the text it came as.
 """
 
 from __future__ import annotations
@@ -22,23 +25,47 @@ import math
 import os
 import socket
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
 __all__ = [
     "MAX_METADATA_BYTES",
     "MAX_REQUEST_BYTES",
     "OPS",
-    "SNAPSHOT_PREFIX",
+    "ArmRequest",
+    "ChannelRefusal",
     "ControlPort",
+    "ControllerRequest",
     "ControllerUpdate",
+    "DisarmRequest",
+    "DisturbanceRequest",
     "DisturbanceUpdate",
+    "EstopRequest",
+    "Incoming",
+    "Reply",
+    "Request",
+    "ResetEstopRequest",
     "RunStart",
+    "RunStartRequest",
+    "RunStopRequest",
+    "SetpointRequest",
     "SetpointUpdate",
+    "StatusRequest",
+    "StatusUpdate",
+    "SubscribeRequest",
+    "Telemetry",
     "ask_control",
     "control_socket_path",
+    "decode_from_control",
+    "decode_request",
+    "encode_refusal",
+    "encode_reply",
+    "encode_request",
+    "encode_snapshot",
+    "encode_status",
     "send_estop",
 ]
 
@@ -48,9 +75,6 @@ MAX_METADATA_BYTES = 64 * 1024
 #: One request line on the control channel (a run start with its metadata is the largest).
 MAX_REQUEST_BYTES = 256 * 1024
 SNAPSHOT_PREFIX = b'{"snapshot":'
-
-OPS = ("subscribe", "status", "estop", "arm", "disarm", "reset_estop", "setpoint", "controller",
-       "disturbance", "run_start", "run_stop")
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
@@ -143,6 +167,242 @@ def _require_utf8(value: Any) -> None:
         raise ValueError("holds a lone surrogate (\\ud800-\\udfff), which is not text") from exc
 
 
+# -- requests: API -> control -------------------------------------------------------------
+
+
+class _NoArgs(BaseModel):
+    """The arguments of a request that takes none (any given are ignored)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+
+class SubscribeArgs(BaseModel):
+    """The subscribing link's name, for the control process's log."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    name: Any = None
+
+
+class SubscribeRequest(BaseModel):
+    """Every tick's snapshot and the status to this link from now on; losing it faults."""
+
+    op: Literal["subscribe"] = "subscribe"
+    args: SubscribeArgs = Field(default_factory=SubscribeArgs)
+
+
+class StatusRequest(BaseModel):
+    """Nothing but the status that every reply carries."""
+
+    op: Literal["status"] = "status"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+class EstopRequest(BaseModel):
+    """Any state -> ESTOP, venting at once."""
+
+    op: Literal["estop"] = "estop"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+class ArmRequest(BaseModel):
+    """IDLE -> ARMED (then RUNNING)."""
+
+    op: Literal["arm"] = "arm"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+class DisarmRequest(BaseModel):
+    """Back to IDLE, vented."""
+
+    op: Literal["disarm"] = "disarm"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+class ResetEstopRequest(BaseModel):
+    """ESTOP -> IDLE."""
+
+    op: Literal["reset_estop"] = "reset_estop"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+class SetpointRequest(BaseModel):
+    """A new goal (``PUT /api/setpoint``)."""
+
+    op: Literal["setpoint"] = "setpoint"
+    args: SetpointUpdate
+
+
+class ControllerRequest(BaseModel):
+    """A new law, gains or settings (``PUT /api/controller``)."""
+
+    op: Literal["controller"] = "controller"
+    args: ControllerUpdate
+
+
+class DisturbanceRequest(BaseModel):
+    """A disturbance on a simulated or emulated plant (``PUT /api/sim/disturbance``)."""
+
+    op: Literal["disturbance"] = "disturbance"
+    args: DisturbanceUpdate
+
+
+class RunStartRequest(BaseModel):
+    """Start recording (``POST /api/runs``)."""
+
+    op: Literal["run_start"] = "run_start"
+    args: RunStart
+
+
+class RunStopRequest(BaseModel):
+    """Stop the recording in progress."""
+
+    op: Literal["run_stop"] = "run_stop"
+    args: _NoArgs = Field(default_factory=_NoArgs)
+
+
+#: Every request the control side answers, told apart by ``op``.
+Request = Annotated[
+    SubscribeRequest | StatusRequest | EstopRequest | ArmRequest | DisarmRequest
+    | ResetEstopRequest | SetpointRequest | ControllerRequest | DisturbanceRequest
+    | RunStartRequest | RunStopRequest,
+    Field(discriminator="op"),
+]
+_REQUEST: TypeAdapter[Request] = TypeAdapter(Request)
+
+#: The ops, in the union's order.
+OPS: tuple[str, ...] = tuple(
+    model.model_fields["op"].default for model in (
+        SubscribeRequest, StatusRequest, EstopRequest, ArmRequest, DisarmRequest,
+        ResetEstopRequest, SetpointRequest, ControllerRequest, DisturbanceRequest,
+        RunStartRequest, RunStopRequest))
+
+
+class ChannelRefusal(Exception):
+    """A request the control side refuses: ``status`` is the HTTP status the API answers."""
+
+    def __init__(self, status: int, detail: Any, request_id: Any = None) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.request_id = request_id
+
+
+@dataclass(frozen=True)
+class Incoming:
+    """A request line, decoded: its id (echoed in the reply), who sent it, what it asks."""
+
+    id: Any
+    client: str | None
+    request: Request
+
+
+def encode_request(request_id: int, request: Request, client: str | None) -> bytes:
+    """One request line."""
+    return json.dumps({"id": request_id, "op": request.op, "client": client,
+                       "args": request.args.model_dump()}, allow_nan=False).encode() + b"\n"
+
+
+def decode_request(line: bytes) -> Incoming:
+    """A request line, checked; raises :class:`ChannelRefusal` (400 or 422) saying why."""
+    try:
+        raw = json.loads(line)
+    except ValueError as exc:
+        raise ChannelRefusal(400, f"bad request line: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ChannelRefusal(400, "bad request line: a request is a JSON object")
+    request_id = raw.get("id")
+    op = raw.get("op")
+    if op not in OPS:
+        raise ChannelRefusal(400, f"unknown op {op!r}", request_id)
+    client = raw.get("client")
+    args = raw.get("args") or {}
+    if not isinstance(args, dict):
+        raise ChannelRefusal(400, "args must be an object", request_id)
+    try:
+        request = _REQUEST.validate_python({"op": op, "args": args})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = first["loc"][2:]  # past the union's tag and "args"
+        raise ChannelRefusal(422, {"field": ".".join(str(p) for p in where),
+                                   "message": first["msg"]}, request_id) from exc
+    return Incoming(request_id, str(client)[:200] if client is not None else None, request)
+
+
+# -- replies, status, telemetry: control -> API ----------------------------------------------
+
+
+def encode_reply(request_id: Any, result: Any, status: dict[str, Any]) -> bytes:
+    """The answer to a request that was done; the status after it rides along."""
+    return _line({"reply": request_id, "ok": True, "result": result, "status": status})
+
+
+def encode_refusal(request_id: Any, status: int, detail: Any) -> bytes:
+    """The answer to a request that was refused: the HTTP status and why."""
+    return _line({"reply": request_id, "ok": False,
+                  "error": {"status": status, "detail": detail}})
+
+
+def encode_status(status: dict[str, Any]) -> bytes:
+    """The control side's status, between replies."""
+    return _line({"status": status})
+
+
+def encode_snapshot(message: dict[str, Any]) -> bytes:
+    """A tick's telemetry message (``Snapshot.to_json()``) as its line."""
+    return SNAPSHOT_PREFIX + json.dumps(message, allow_nan=False).encode() + b"}\n"
+
+
+def _line(message: dict[str, Any]) -> bytes:
+    return json.dumps(message, allow_nan=False, default=str).encode() + b"\n"
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """A tick's telemetry message: the text as it came (forwarded as is) and parsed."""
+
+    text: str
+    message: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StatusUpdate:
+    """The control side's status."""
+
+    status: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to request ``id``: its result, or the HTTP status and detail of a refusal."""
+
+    id: Any
+    ok: bool
+    result: Any = None
+    error_status: int = 500
+    error_detail: Any = None
+    status: dict[str, Any] | None = None
+
+
+def decode_from_control(line: bytes) -> Telemetry | StatusUpdate | Reply | None:
+    """A line from the control side (``None``: none of these); raises ``ValueError``."""
+    if line.startswith(SNAPSHOT_PREFIX):
+        text = line[len(SNAPSHOT_PREFIX):].rstrip()[:-1].decode()
+        return Telemetry(text, json.loads(text))
+    message = json.loads(line)
+    if not isinstance(message, dict):
+        raise ValueError("a line from the control process is a JSON object")
+    status = message.get("status")
+    if "reply" in message and message["reply"] is not None:
+        error = message.get("error") or {}
+        return Reply(message["reply"], bool(message.get("ok")), message.get("result"),
+                     int(error.get("status", 500)), error.get("detail"),
+                     status if isinstance(status, dict) else None)
+    if isinstance(status, dict):
+        return StatusUpdate(status)
+    return None
+
+
 def control_socket_path(data_dir: Path) -> Path:
     """Where the control process of ``data_dir`` listens (``labd estop`` looks there too).
 
@@ -168,7 +428,7 @@ def ask_control(socket_path: Path, op: str, client: str | None = None,
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout_s)
         sock.connect(str(socket_path))
-        sock.sendall(json.dumps({"id": 1, "op": op, "client": client}).encode() + b"\n")
+        sock.sendall(encode_request(1, _REQUEST.validate_python({"op": op}), client))
         data = b""
         while not data.endswith(b"\n"):
             chunk = sock.recv(65536)
@@ -211,8 +471,8 @@ class ControlPort(Protocol):
     async def close(self) -> None:
         """Disconnect (and stop a control side the port runs itself)."""
 
-    async def request(self, op: str, args: dict[str, Any] | None = None,
-                      client: str | None = None, timeout_s: float = 10.0) -> Any:
+    async def request(self, request: Request, client: str | None = None,
+                      timeout_s: float = 10.0) -> Any:
         """One request's result; raises ``ControlRefused`` or ``ControlUnavailable``."""
 
     def merged_status(self) -> dict[str, Any] | None:

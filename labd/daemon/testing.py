@@ -17,7 +17,7 @@ from fastapi import FastAPI
 
 from labd.daemon._settings import Settings
 from labd.daemon.api import ControlLink, create_app
-from labd.daemon.channel import control_socket_path
+from labd.daemon.channel import Request, control_socket_path
 from labd.daemon.control import ControlService, Daemon
 from labd.profiles import Profile, load_profile
 
@@ -75,9 +75,9 @@ class InProcessControl:
             self._opened = False
             await self.service.close()
 
-    async def request(self, op: str, args: dict[str, Any] | None = None,
-                      client: str | None = None, timeout_s: float = 10.0) -> Any:
-        return await self.link.request(op, args, client, timeout_s)
+    async def request(self, request: Request, client: str | None = None,
+                      timeout_s: float = 10.0) -> Any:
+        return await self.link.request(request, client, timeout_s)
 
     def merged_status(self) -> dict[str, Any] | None:
         return self.link.merged_status()

@@ -14,7 +14,7 @@ All quantities are SI as the paper gives them; arrays are ``float64``, shape ``(
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TypeAlias
+from typing import Protocol, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -43,6 +43,21 @@ def default_link_fractions(n: int) -> tuple[tuple[float, ...], float]:
     moving = tuple([segment] * (n - 1) + [segment / 2])
     return moving, segment / 2
 
+
+
+class PlantDescription(Protocol):
+    """What a chain is built from: a hardware profile's ``[plant]`` table, say."""
+
+    @property
+    def joints(self) -> int: ...
+    @property
+    def length_m(self) -> float: ...
+    @property
+    def mass_kg(self) -> float: ...
+    @property
+    def stiffness_n_m_per_rad(self) -> float: ...
+    @property
+    def damping_n_m_s_per_rad(self) -> float: ...
 
 @dataclass(frozen=True)
 class Chain:
@@ -108,6 +123,13 @@ class Chain:
     def total_length(self) -> float:
         """``lT``: stub plus moving links [m]."""
         return float(self.stub_length + self.lengths.sum())
+
+    @classmethod
+    def of_plant(cls, plant: PlantDescription) -> Chain:
+        """The chain a profile's ``[plant]`` describes (the paper's masses, :meth:`paper`)."""
+        return cls.paper(plant.joints, length=plant.length_m, mass=plant.mass_kg,
+                         stiffness=plant.stiffness_n_m_per_rad,
+                         damping=plant.damping_n_m_s_per_rad)
 
     @classmethod
     def paper(

@@ -12,10 +12,7 @@ from labd.rig._sim import SimRig
 def build_rig(profile: Profile, *, start_s: float = 0.0) -> Rig:
     """The rig for ``profile`` (not started)."""
     plant = profile.plant
-    chain = Chain.paper(
-        plant.joints, length=plant.length_m, mass=plant.mass_kg,
-        stiffness=plant.stiffness_n_m_per_rad, damping=plant.damping_n_m_s_per_rad,
-    )
+    chain = Chain.of_plant(plant)
     regulators = (RegulatorCalibration.from_profile(profile.regulators)
                   if profile.regulators is not None else None)
     if profile.tier == "sim":

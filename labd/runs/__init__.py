@@ -1,7 +1,7 @@
 """Run records on disk: a tick's snapshot, the run folders, their index, the data folder's lock.
 
 The control process writes them (one :class:`RunRecorder`, holding the data folder's lock);
-the API process and the CLI only read them (:class:`RunIndexReader`,
+the API process and the CLI only read them (:class:`RunFolders`, :class:`RunIndexReader`,
 :func:`read_samples`, :func:`read_events`, :func:`render_run_figures`).
 """
 
@@ -13,6 +13,7 @@ from labd.runs._recorder import (
     RecordingError,
     RecordingFailure,
     RecordingUnavailable,
+    RunFolders,
     RunInfo,
     RunNotFound,
     RunRecorder,
@@ -29,6 +30,7 @@ __all__ = [
     "RecordingError",
     "RecordingFailure",
     "RecordingUnavailable",
+    "RunFolders",
     "RunIndexReader",
     "RunInfo",
     "RunNotFound",

@@ -67,6 +67,7 @@ __all__ = [
     "RecordingError",
     "RecordingFailure",
     "RecordingUnavailable",
+    "RunFolders",
     "RunInfo",
     "RunNotFound",
     "RunRecorder",
@@ -150,6 +151,72 @@ class RunInfo:
         return out
 
 
+class RunFolders:
+    """Reads the run folders of ``data_dir/runs/`` (what :class:`RunRecorder` wrote).
+
+    The API process and the CLI read runs with this; only the control process's
+    :class:`RunRecorder` writes them.
+    """
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = Path(data_dir)
+        self.runs_dir = self.data_dir / "runs"
+
+    def list_runs(self, read: Callable[[Path], RunInfo] | None = None) -> list[RunInfo]:
+        """Every run in the data folder, newest first; unreadable folders are skipped."""
+        if not self.runs_dir.is_dir():
+            return []
+        read = read or self.read
+        runs = []
+        for path in self.runs_dir.iterdir():
+            if _ID.match(path.name) and path.is_dir():
+                try:
+                    runs.append(read(path))
+                except RunNotFound:
+                    continue
+        return sorted(runs, key=lambda r: (r.started_at, r.id), reverse=True)
+
+    def get_run(self, run_id: str) -> RunInfo:
+        """One run, with its files; :class:`RunNotFound` if there is none.
+
+        For an interrupted run, ``rows_written`` counts the complete rows on disk.
+        """
+        return self.read(self.run_dir(run_id), count_rows=True)
+
+    def run_dir(self, run_id: str) -> Path:
+        """The folder of an existing run; the id is checked first, so no path escapes."""
+        if not isinstance(run_id, str) or not _ID.match(run_id):
+            raise RunNotFound(f"not a run id: {run_id!r}")
+        path = self.runs_dir / run_id
+        if not path.is_dir():
+            raise RunNotFound(f"no run {run_id}")
+        return path
+
+    def read(self, path: Path, *, count_rows: bool = False) -> RunInfo:
+        """The run in folder ``path``; ``count_rows``: count an interrupted run's rows."""
+        try:
+            content = json.loads((path / "metadata.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise RunNotFound(f"run {path.name}: unreadable metadata.json ({exc})") from exc
+        exit_path = path / "exit.json"
+        end: dict[str, Any] = {}
+        if exit_path.exists():
+            try:
+                end = json.loads(exit_path.read_text())
+            except (OSError, ValueError):
+                end = {"status": "interrupted", "error": "unreadable exit.json"}
+        rows_written = end.get("rows_written")
+        if rows_written is None and count_rows:
+            rows_written = _count_rows(path / "samples.csv")
+        return RunInfo(
+            id=path.name, path=path, status=str(end.get("status", "interrupted")),
+            started_at=str(content.get("started_at", "")), ended_at=end.get("ended_at"),
+            note=content.get("note"), metadata=content,
+            rows_written=rows_written, rows_dropped=end.get("rows_dropped"),
+            files=_files(path), error=end.get("error"), incomplete=end.get("incomplete"),
+        )
+
+
 class RunRecorder:
     """Records at most one run at a time into ``data_dir/runs/``.
 
@@ -175,7 +242,9 @@ class RunRecorder:
         if not 0 < flush_interval_s <= 1.0:
             raise ValueError("flush_interval_s must be in (0, 1] s: a crash may lose that much")
         self.data_dir = Path(data_dir)
-        self.runs_dir = self.data_dir / "runs"
+        #: The folders this recorder writes, read back.
+        self.folders = RunFolders(self.data_dir)
+        self.runs_dir = self.folders.runs_dir
         #: Held when ``exclusive`` (the daemon's recorder): a second one raises DataDirLocked.
         self.data_lock = DataDirLock.acquire(self.data_dir) if exclusive else None
         #: Called once per failed run, from :meth:`record` (the loop's thread); must not raise.
@@ -382,36 +451,19 @@ class RunRecorder:
         writer = self._writer
         return None if writer is None else self._info_of_current(writer)
 
-    # -- every run on disk -----------------------------------------------------------------
+    # -- every run on disk (the run being recorded with its live counts) ------------------
 
     def list_runs(self) -> list[RunInfo]:
         """Every run in the data folder, newest first; unreadable folders are skipped."""
-        if not self.runs_dir.is_dir():
-            return []
-        runs = []
-        for path in self.runs_dir.iterdir():
-            if _ID.match(path.name) and path.is_dir():
-                try:
-                    runs.append(self._read(path))
-                except RunNotFound:
-                    continue
-        return sorted(runs, key=lambda r: (r.started_at, r.id), reverse=True)
+        return self.folders.list_runs(self._read)
 
     def get_run(self, run_id: str) -> RunInfo:
-        """One run, with its files; :class:`RunNotFound` if there is none.
-
-        For an interrupted run, ``rows_written`` counts the complete rows on disk.
-        """
+        """One run, with its files; :class:`RunNotFound` if there is none."""
         return self._read(self.run_dir(run_id), count_rows=True)
 
     def run_dir(self, run_id: str) -> Path:
-        """The folder of an existing run; the id is checked first, so no path escapes."""
-        if not isinstance(run_id, str) or not _ID.match(run_id):
-            raise RunNotFound(f"not a run id: {run_id!r}")
-        path = self.runs_dir / run_id
-        if not path.is_dir():
-            raise RunNotFound(f"no run {run_id}")
-        return path
+        """The folder of an existing run (see :meth:`RunFolders.run_dir`)."""
+        return self.folders.run_dir(run_id)
 
     # -- internals --------------------------------------------------------------------------
 
@@ -439,27 +491,7 @@ class RunRecorder:
         writer = self._writer
         if writer is not None and writer.path == path:
             return self._info_of_current(writer)
-        try:
-            content = json.loads((path / "metadata.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise RunNotFound(f"run {path.name}: unreadable metadata.json ({exc})") from exc
-        exit_path = path / "exit.json"
-        end: dict[str, Any] = {}
-        if exit_path.exists():
-            try:
-                end = json.loads(exit_path.read_text())
-            except (OSError, ValueError):
-                end = {"status": "interrupted", "error": "unreadable exit.json"}
-        rows_written = end.get("rows_written")
-        if rows_written is None and count_rows:
-            rows_written = _count_rows(path / "samples.csv")
-        return RunInfo(
-            id=path.name, path=path, status=str(end.get("status", "interrupted")),
-            started_at=str(content.get("started_at", "")), ended_at=end.get("ended_at"),
-            note=content.get("note"), metadata=content,
-            rows_written=rows_written, rows_dropped=end.get("rows_dropped"),
-            files=_files(path), error=end.get("error"), incomplete=end.get("incomplete"),
-        )
+        return self.folders.read(path, count_rows=count_rows)
 
 
 class _Writer:

@@ -65,6 +65,45 @@ class Snapshot:
         message: dict[str, Any] = finite_json(asdict(self))
         return message
 
+    @classmethod
+    def from_json(cls, message: dict[str, Any]) -> Snapshot:
+        """The snapshot a telemetry message (:meth:`to_json`) came from (``None``: NaN).
+
+        The fields the 3D view reads are required; the timing figures, pressures and
+        voltages, and ``u_terms`` take their defaults when the message leaves them out.
+        """
+
+        def number(value: Any) -> float:
+            return float("nan") if value is None else float(value)
+
+        def triple(value: Any) -> tuple[float, float, float] | None:
+            if value is None:
+                return None
+            a, b, c = (number(x) for x in value)
+            return (a, b, c)
+
+        q = message.get("q")
+        return cls(
+            t=number(message["t"]), tick=int(message["tick"]), state=State(message["state"]),
+            theta=number(message["theta"]), theta_d=number(message["theta_d"]),
+            theta_dot=number(message["theta_dot"]), phi=number(message["phi"]),
+            phi_d=number(message["phi_d"]), u=number(message["u"]),
+            u_terms={k: number(v) for k, v in (message.get("u_terms") or {}).items()},
+            pressures_bar=triple(message.get("pressures_bar")) or (0.0, 0.0, 0.0),
+            voltages_v=triple(message.get("voltages_v")) or (0.0, 0.0, 0.0),
+            estimate=None if message.get("estimate") is None else float(message["estimate"]),
+            estimate_kind=message.get("estimate_kind"), controller=message.get("controller", ""),
+            q=None if q is None else tuple(number(x) for x in q),
+            disturbance=message.get("disturbance", "none"),
+            period_error_ms=number(message.get("period_error_ms", 0.0)),
+            compute_ms=number(message.get("compute_ms", 0.0)),
+            latency_ms=number(message.get("latency_ms", 0.0)), fault=message.get("fault"),
+            simulated=bool(message.get("simulated", True)),
+            measured_pressures_bar=triple(message.get("measured_pressures_bar")),
+            u_applied=number(message.get("u_applied", 0.0)),
+            saturation=message.get("saturation"),
+        )
+
 
 def finite_json(value: Any) -> Any:
     """``value`` with non-finite floats as ``None`` and enums as their values (JSON-ready)."""

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -19,7 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import LabdError
-from labd.daemon.channel import SNAPSHOT_PREFIX
+from labd.daemon.channel import (
+    Reply,
+    Request,
+    StatusUpdate,
+    SubscribeArgs,
+    SubscribeRequest,
+    Telemetry,
+    decode_from_control,
+    encode_request,
+)
 
 __all__ = ["ControlLink", "ControlRefused", "ControlUnavailable"]
 
@@ -60,7 +68,7 @@ class ControlLink:
         self.lost_at: float | None = None
         self.lost_reason: str | None = None
         self._writer: asyncio.StreamWriter | None = None
-        self._pending: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._pending: dict[int, asyncio.Future[Reply]] = {}
         self._ids = itertools.count(1)
         self._task: asyncio.Task[None] | None = None
 
@@ -92,29 +100,26 @@ class ControlLink:
         if self._writer is not None:
             self._writer.close()
 
-    async def request(self, op: str, args: dict[str, Any] | None = None,
-                      client: str | None = None, timeout_s: float = 10.0) -> Any:
+    async def request(self, request: Request, client: str | None = None,
+                      timeout_s: float = 10.0) -> Any:
         """Send one request; returns its result. Raises ControlRefused / ControlUnavailable."""
         writer = self._writer
         if writer is None or not self.connected.is_set():
             raise ControlUnavailable(self.unavailable_reason())
         request_id = next(self._ids)
-        future: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        future: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
         self._pending[request_id] = future
         try:
-            line = json.dumps({"id": request_id, "op": op, "client": client,
-                               "args": args or {}}, allow_nan=False).encode() + b"\n"
-            writer.write(line)
+            writer.write(encode_request(request_id, request, client))
             reply = await asyncio.wait_for(future, timeout_s)
         except TimeoutError as exc:
-            raise ControlUnavailable(
-                f"the control process did not answer {op!r} in {timeout_s:g} s") from exc
+            raise ControlUnavailable(f"the control process did not answer {request.op!r} "
+                                     f"in {timeout_s:g} s") from exc
         finally:
             self._pending.pop(request_id, None)
-        if not reply.get("ok"):
-            error = reply.get("error") or {}
-            raise ControlRefused(int(error.get("status", 500)), error.get("detail"))
-        return reply.get("result")
+        if not reply.ok:
+            raise ControlRefused(reply.error_status, reply.error_detail)
+        return reply.result
 
     def unavailable_reason(self) -> str:
         """Why requests fail now, in words."""
@@ -137,7 +142,8 @@ class ControlLink:
             self.connected.set()
             reason = "link closed"
             try:
-                subscribe = asyncio.create_task(self.request("subscribe", {"name": self.name}))
+                subscribe = asyncio.create_task(
+                    self.request(SubscribeRequest(args=SubscribeArgs(name=self.name))))
                 await self._read(reader)
                 subscribe.cancel()
             except (ConnectionError, OSError) as exc:
@@ -166,22 +172,20 @@ class ControlLink:
             line = await reader.readline()
             if not line:
                 return
-            if line.startswith(SNAPSHOT_PREFIX):
-                text = line[len(SNAPSHOT_PREFIX):].rstrip()[:-1].decode()
-                message = json.loads(text)
-                self.snapshot = message
+            message = decode_from_control(line)
+            if isinstance(message, Telemetry):
+                self.snapshot = message.message
                 if self.on_snapshot is not None:
                     try:
-                        self.on_snapshot(text, message)
+                        self.on_snapshot(message.text, message.message)
                     except Exception:  # a subscriber's bug must not drop the link
                         log.exception("snapshot subscriber failed")
-                continue
-            message = json.loads(line)
-            if "status" in message and message["status"] is not None:
-                self.status = message["status"]
-            request_id = message.get("reply")
-            if request_id is not None:
-                future = self._pending.get(request_id)
+            elif isinstance(message, StatusUpdate):
+                self.status = message.status
+            elif isinstance(message, Reply):
+                if message.status is not None:
+                    self.status = message.status
+                future = self._pending.get(message.id)
                 if future is not None and not future.done():
                     future.set_result(message)
 

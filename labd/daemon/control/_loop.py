@@ -135,10 +135,7 @@ class Daemon:
         self.clock = clock
         self.on_event = on_event
         plant = profile.plant
-        self.chain = Chain.paper(
-            plant.joints, length=plant.length_m, mass=plant.mass_kg,
-            stiffness=plant.stiffness_n_m_per_rad, damping=plant.damping_n_m_s_per_rad,
-        )
+        self.chain = Chain.of_plant(plant)
         self.period_s = profile.loop.period_s
         p0, p1, p2 = profile.actuation.max_pressure_bar
         self.limits = ChamberLimits((p0, p1, p2))

@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-from pydantic import ValidationError
 
 from labd import __version__
 from labd.core import (
@@ -38,11 +36,23 @@ from labd.daemon._child import bind_listener
 from labd.daemon._settings import Settings
 from labd.daemon.channel import (
     MAX_REQUEST_BYTES,
-    OPS,
-    ControllerUpdate,
-    DisturbanceUpdate,
-    RunStart,
-    SetpointUpdate,
+    ArmRequest,
+    ChannelRefusal,
+    ControllerRequest,
+    DisarmRequest,
+    DisturbanceRequest,
+    EstopRequest,
+    ResetEstopRequest,
+    RunStartRequest,
+    RunStopRequest,
+    SetpointRequest,
+    StatusRequest,
+    SubscribeRequest,
+    decode_request,
+    encode_refusal,
+    encode_reply,
+    encode_snapshot,
+    encode_status,
 )
 from labd.daemon.control._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
 from labd.daemon.control._estop_door import EstopDoor
@@ -80,10 +90,9 @@ class _Link:
     backlogged_since: float | None = None
     tasks: set[asyncio.Task[None]] = field(default_factory=set)
 
-    def send(self, message: dict[str, Any]) -> None:
+    def write(self, line: bytes) -> None:
         if not self.writer.is_closing():
-            data = json.dumps(message, allow_nan=False, default=str).encode() + b"\n"
-            self.writer.write(data)
+            self.writer.write(line)
 
 
 class ControlService:
@@ -113,6 +122,14 @@ class ControlService:
         self._status_every = max(1, round(STATUS_PERIOD_S * profile.loop.rate_hz))
         self._ticks_to_status = self._status_every
         self.garbage = SlackCollector()
+        #: Who answers each request of the channel's union (``subscribe`` is the link's own).
+        self._handlers: dict[type, Callable[[Any, str | None], Awaitable[Any]]] = {
+            StatusRequest: self._status, EstopRequest: self._estop,
+            ArmRequest: self._transition, DisarmRequest: self._transition,
+            ResetEstopRequest: self._transition, SetpointRequest: self._setpoint,
+            ControllerRequest: self._controller, DisturbanceRequest: self._set_disturbance,
+            RunStartRequest: self._start_run, RunStopRequest: self._stop_run,
+        }
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -249,16 +266,14 @@ class ControlService:
         subscribed = [link for link in self._links if link.subscribed]
         if not subscribed:
             return
-        data = (b'{"snapshot":' + json.dumps(snapshot.to_json(), allow_nan=False).encode()
-                + b"}\n")
+        data = encode_snapshot(snapshot.to_json())
         # A change of state, fault or saturation goes out as a status at once, not at the
         # next of the five a second: a saturation may last only a few ticks.
         edge = (snapshot.state, snapshot.fault, getattr(snapshot, "saturation", None))
         if edge != self._last_edge:
             self._last_edge = edge
             with contextlib.suppress(Exception):
-                data += json.dumps({"status": self.status()}, allow_nan=False,
-                                   default=str).encode() + b"\n"
+                data += encode_status(self.status())
         for link in subscribed:
             transport = link.writer.transport
             if transport.is_closing():
@@ -282,7 +297,7 @@ class ControlService:
             if link.subscribed and link.writer.transport.get_write_buffer_size() < (
                     BACKLOG_BYTES):
                 with contextlib.suppress(Exception):
-                    link.send({"status": self.status(refresh_timing=True)})
+                    link.write(encode_status(self.status(refresh_timing=True)))
 
     # -- requests -------------------------------------------------------------------------
 
@@ -323,87 +338,73 @@ class ControlService:
     async def _answer(self, link: _Link, line: bytes) -> None:
         request_id: Any = None
         try:
-            request = json.loads(line)
-            if not isinstance(request, dict):
-                raise ValueError("a request is a JSON object")
-            request_id = request.get("id")
-            op = request.get("op")
-            if op not in OPS:
-                raise _Refusal(400, f"unknown op {op!r}")
-            client = request.get("client")
-            client = str(client)[:200] if client is not None else None
-            args = request.get("args") or {}
-            if not isinstance(args, dict):
-                raise _Refusal(400, "args must be an object")
-            if op == "subscribe":
+            incoming = decode_request(line)
+            request_id = incoming.id
+            request = incoming.request
+            if isinstance(request, SubscribeRequest):
                 link.subscribed = True
-                link.name = str(args.get("name", link.name))[:64]
+                if request.args.name is not None:
+                    link.name = str(request.args.name)[:64]
                 result: Any = {"version": __version__, "pid": os.getpid()}
             else:
-                result = await self._do(op, args, client)
-            reply: dict[str, Any] = {"reply": request_id, "ok": True, "result": result,
-                                     "status": self.status()}
-        except _Refusal as exc:
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": exc.status, "detail": exc.detail}}
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            reply = {"reply": request_id, "ok": False, "error": {"status": 422, "detail": {
-                "field": ".".join(str(p) for p in first["loc"]), "message": first["msg"]}}}
+                result = await self._handlers[type(request)](request, incoming.client)
+            reply = encode_reply(request_id, result, self.status())
+        except ChannelRefusal as exc:
+            reply = encode_refusal(exc.request_id if request_id is None else request_id,
+                                   exc.status, exc.detail)
         except ValueError as exc:
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": 400, "detail": f"bad request line: {exc}"}}
+            reply = encode_refusal(request_id, 400, f"bad request line: {exc}")
         except Exception as exc:  # a bug answering one request must not take the link down
             log.exception("control request failed")
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": 500, "detail": f"internal error: {exc!r}"}}
-        link.send(reply)
+            reply = encode_refusal(request_id, 500, f"internal error: {exc!r}")
+        link.write(reply)
 
-    async def _do(self, op: str, args: dict[str, Any], client: str | None) -> Any:
-        daemon = self.daemon
-        assert daemon is not None
-        if op == "estop":
-            return {"state": daemon.estop(client).value,
-                    "vented_monotonic_s": daemon.vented_monotonic_s}
-        if op in ("arm", "disarm", "reset_estop"):
-            try:
-                return {"state": getattr(daemon, op)(client).value}
-            except TransitionRefused as exc:
-                raise _Refusal(409, str(exc)) from exc
-        if op == "status":
-            return None
-        if op == "setpoint":
-            body = SetpointUpdate.model_validate(args)
-            try:
-                sp = daemon.set_setpoint(body.theta_rad, body.phi_rad, body.ramp_s, client)
-            except SetpointRefused as exc:  # outside the profile's safe envelope
-                raise _Refusal(422, {"field": exc.field, "message": str(exc)}) from exc
-            return {"setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad,
-                                 "ramp_s": sp.ramp_s}, "warnings": sp.warnings}
-        if op == "controller":
-            update = ControllerUpdate.model_validate(args)
-            try:
-                warnings = daemon.set_controller(update.kind, dict(update.gains), client,
-                                                 settings=dict(update.settings))
-            except ControllerRejected as exc:
-                raise _Refusal(422, {"field": exc.field, "message": str(exc)}) from exc
-            return {"controller": controller_json(daemon), "warnings": warnings}
-        if op == "disturbance":
-            return await self._set_disturbance(DisturbanceUpdate.model_validate(args), client)
-        if op == "run_start":
-            return await self._start_run(RunStart.model_validate(args), client)
-        if op == "run_stop":
-            return await self._stop_run()
-        raise _Refusal(400, f"unknown op {op!r}")
+    # -- one handler per request (``_handlers``); a refusal is a ChannelRefusal ------------
 
-    async def _set_disturbance(self, body: DisturbanceUpdate, client: str | None) -> Any:
-        daemon = self.daemon
-        assert daemon is not None
+    def _running(self) -> Daemon:
+        assert self.daemon is not None, "requests are served only once the loop exists"
+        return self.daemon
+
+    async def _estop(self, request: EstopRequest, client: str | None) -> Any:
+        daemon = self._running()
+        return {"state": daemon.estop(client).value,
+                "vented_monotonic_s": daemon.vented_monotonic_s}
+
+    async def _transition(self, request: ArmRequest | DisarmRequest | ResetEstopRequest,
+                          client: str | None) -> Any:
+        try:
+            return {"state": getattr(self._running(), request.op)(client).value}
+        except TransitionRefused as exc:
+            raise ChannelRefusal(409, str(exc)) from exc
+
+    async def _status(self, request: StatusRequest, client: str | None) -> Any:
+        return None
+
+    async def _setpoint(self, request: SetpointRequest, client: str | None) -> Any:
+        body = request.args
+        try:
+            sp = self._running().set_setpoint(body.theta_rad, body.phi_rad, body.ramp_s, client)
+        except SetpointRefused as exc:  # outside the profile's safe envelope
+            raise ChannelRefusal(422, {"field": exc.field, "message": str(exc)}) from exc
+        return {"setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad,
+                             "ramp_s": sp.ramp_s}, "warnings": sp.warnings}
+
+    async def _controller(self, request: ControllerRequest, client: str | None) -> Any:
+        update, daemon = request.args, self._running()
+        try:
+            warnings = daemon.set_controller(update.kind, dict(update.gains), client,
+                                             settings=dict(update.settings))
+        except ControllerRejected as exc:
+            raise ChannelRefusal(422, {"field": exc.field, "message": str(exc)}) from exc
+        return {"controller": controller_json(daemon), "warnings": warnings}
+
+    async def _set_disturbance(self, request: DisturbanceRequest, client: str | None) -> Any:
+        body, daemon = request.args, self._running()
         rig = daemon.rig
         if not (isinstance(rig, SimRig) or rig.takes_disturbance):
-            raise _Refusal(409, "disturbances can be set on simulated profiles only")
+            raise ChannelRefusal(409, "disturbances can be set on simulated profiles only")
         if body.kind == "gravity" and body.value < 0:
-            raise _Refusal(422, {"field": "value", "message":
+            raise ChannelRefusal(422, {"field": "value", "message":
                                  "gravity value is a magnitude; use mounting for the sign"})
         if isinstance(rig, SimRig):
             onset = rig.plant_time_s(daemon.clock()) + body.onset_s
@@ -413,15 +414,15 @@ class ControlService:
                 await rig.set_disturbance_after(
                     Disturbance(body.kind, body.value, body.onset_s, body.mounting))
             except (RuntimeError, ValueError) as exc:
-                raise _Refusal(503, str(exc)) from exc
+                raise ChannelRefusal(503, str(exc)) from exc
         detail = {"kind": body.kind, "value": body.value, "onset_s": body.onset_s,
                   "mounting": body.mounting}
         daemon._event("disturbance", detail, client)
         return {"disturbance": detail}
 
-    async def _start_run(self, body: RunStart, client: str | None) -> Any:
-        daemon, recorder = self.daemon, self.recorder
-        assert daemon is not None and recorder is not None
+    async def _start_run(self, request: RunStartRequest, client: str | None) -> Any:
+        body, daemon, recorder = request.args, self._running(), self.recorder
+        assert recorder is not None
         metadata = {
             "profile": daemon.profile.name, "tier": daemon.profile.tier,
             "simulated": daemon.rig.simulated, "labd_version": __version__,
@@ -436,20 +437,20 @@ class ControlService:
             run = await asyncio.to_thread(recorder.start, metadata, note=body.note,
                                           user_metadata=body.metadata)
         except RecordingError as exc:
-            raise _Refusal(409, str(exc)) from exc
+            raise ChannelRefusal(409, str(exc)) from exc
         except ValueError as exc:
-            raise _Refusal(422, {"field": "metadata", "message": str(exc)}) from exc
+            raise ChannelRefusal(422, {"field": "metadata", "message": str(exc)}) from exc
         return run.to_json()
 
-    async def _stop_run(self) -> Any:
+    async def _stop_run(self, request: RunStopRequest, client: str | None) -> Any:
         recorder = self.recorder
         assert recorder is not None
         if recorder.current is None:
-            raise _Refusal(409, "no run is recording")
+            raise ChannelRefusal(409, "no run is recording")
         try:
             run = await asyncio.to_thread(recorder.stop, "stopped")
         except RecordingError as exc:
-            raise _Refusal(409, str(exc)) from exc
+            raise ChannelRefusal(409, str(exc)) from exc
         return run.to_json()
 
     # -- status ---------------------------------------------------------------------------
@@ -521,13 +522,6 @@ class ControlService:
         activity = getattr(rig, "activity", None)
         status["activity"] = activity() if callable(activity) else None
         return status
-
-
-class _Refusal(Exception):
-    def __init__(self, status: int, detail: Any) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
 
 
 def controller_json(daemon: Daemon) -> dict[str, Any]:
