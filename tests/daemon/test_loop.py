@@ -69,7 +69,7 @@ def test_estop_from_every_state_vents_at_once_and_latches(state: str) -> None:
     if state in ("RUNNING", "FAULT", "ESTOP"):
         run_for(daemon, clock, 1.0)
     if state == "FAULT":
-        daemon._enter_fault("test fault")
+        daemon.safety.enter_fault("test fault")
     if state == "ESTOP":
         daemon.estop()
     assert daemon.state.value == state
@@ -102,7 +102,7 @@ def test_nothing_pressurises_outside_running(state: State) -> None:
     daemon.set_setpoint(1.0)
     daemon.state = state  # forced: even a state reached by a bug must not actuate
     if state is State.ARMED:
-        daemon._armed_s = clock.now
+        daemon.safety.armed_s = clock.now
         daemon.rig.arm_ready = lambda: False  # type: ignore[method-assign]
     run_for(daemon, clock, 0.5)
     assert daemon.state is state
@@ -156,7 +156,7 @@ class BrokenLaw(PIDController):
 def test_a_non_finite_command_is_a_fault_not_an_actuation() -> None:
     daemon, rig, clock = make()
     running(daemon, clock)
-    daemon.controller = BrokenLaw(Kp=0.0, Kv=0.0, Ki=0.0)
+    daemon.law.controller = BrokenLaw(Kp=0.0, Kv=0.0, Ki=0.0)  # past the checks of set_controller
     run_for(daemon, clock, PERIOD)
     assert daemon.state is State.FAULT and "non-finite" in (daemon.fault or "")
     assert not rig._target.any()
@@ -250,7 +250,7 @@ async def test_a_stalled_loop_counts_its_missed_ticks_records_them_and_does_not_
     await asyncio.wait_for(finished.wait(), 10)
     await loop
     overruns = [detail for kind, detail in events if kind == "overrun"]
-    assert daemon.overruns == 3  # the tick due 25 ms later is late by 75 ms and more
+    assert daemon.stats.overruns == 3  # the tick due 25 ms later is late by 75 ms and more
     assert overruns == [{"missed_ticks": 3, "late_ms": pytest.approx(75.0, abs=20.0)}]
     # Missed cycles are skipped, not run back to back: the ticks after the stall keep time.
     gaps = np.diff(ticks)

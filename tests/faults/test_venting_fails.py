@@ -47,7 +47,7 @@ def test_a_failing_vent_leaves_the_loop_ticking_and_the_estop_latching() -> None
     for _ in range(10):  # every tick outside RUNNING vents: each fails, none raises
         clock.now += PERIOD
         daemon.tick(clock.now, clock.now)
-    assert daemon.state is State.ESTOP and daemon.ticks == 50
+    assert daemon.state is State.ESTOP and daemon.stats.ticks == 50
     assert daemon.command == (0.0, VENTED)
     unventable.broken = False
     assert daemon.reset_estop("test") is State.IDLE

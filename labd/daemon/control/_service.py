@@ -461,11 +461,8 @@ class ControlService:
         assert daemon is not None
         if refresh_timing or not self._timing:
             # Percentiles over a minute of ticks: five times a second, not per request.
-            self._timing = {"period_error_ms": daemon.period_error.summary(),
-                            "compute_ms": daemon.compute.summary(),
-                            "latency_ms": daemon.latency.summary()}
-            if isinstance(daemon.rig, SimRig):  # its step runs between ticks, not in them
-                self._timing["plant_step_ms"] = daemon.plant_step.summary()
+            # A sim rig's plant steps between ticks, not in them: its own figure.
+            self._timing = daemon.stats.summary(plant_step=isinstance(daemon.rig, SimRig))
         s = daemon.last
         u, actuation = daemon.command
         sp = daemon.setpoint
@@ -492,10 +489,12 @@ class ControlService:
             "command": {"u": u, "pressures_bar": list(actuation.pressures_bar),
                         "voltages_v": list(actuation.voltages_v)},
             "estimate": s.estimate if s else None,
-            "timing": {**self._timing, "overruns": daemon.overruns, "ticks": daemon.ticks,
+            "timing": {**self._timing, "overruns": daemon.stats.overruns,
+                       "ticks": daemon.stats.ticks,
                        # Ticks rehearsed just before their deadline (Daemon.rehearse), ticks
                        # with too little time left for it, collections run between ticks.
-                       "rehearsed": daemon.rehearsals, "not_rehearsed": daemon.rehearsals_skipped,
+                       "rehearsed": daemon.stats.rehearsals,
+                       "not_rehearsed": daemon.stats.rehearsals_skipped,
                        "gc_between_ticks": list(self.garbage.collections)},
             "faults": [{"t": f.t, "reason": f.reason} for f in daemon.faults[-20:]],
             "fault": daemon.fault,

@@ -1,4 +1,4 @@
-"""Rolling timing statistics, and the cyclic garbage collector moved into the loop's slack.
+"""The ticks' timing statistics, and the cyclic garbage collector moved into the loop's slack.
 
 The statistics: p50, p99 and max over the last minute of ticks.
 """
@@ -34,6 +34,35 @@ class RollingStats:
         """Forget everything."""
         self._values.clear()
         self.maximum = 0.0
+
+
+class TickStatistics:
+    """How the ticks keep time, and how many there were.
+
+    Period error, compute time, sensor-to-actuator latency and the simulated plant's step
+    between ticks [ms]; the counts of ticks, overruns and rehearsals.
+    """
+
+    def __init__(self) -> None:
+        self.period_error = RollingStats()
+        self.compute = RollingStats()
+        #: A simulated plant's step, computed between ticks [ms].
+        self.plant_step = RollingStats()
+        self.latency = RollingStats()
+        self.ticks = 0
+        #: Ticks skipped because the loop was late by more than a period.
+        self.overruns = 0
+        #: Ticks the loop rehearsed just before their deadline, and ticks it had no time to.
+        self.rehearsals = 0
+        self.rehearsals_skipped = 0
+
+    def summary(self, *, plant_step: bool) -> dict[str, dict[str, float]]:
+        """The percentiles for the status (``plant_step``: the rig steps a plant in-process)."""
+        summary = {"period_error_ms": self.period_error.summary(),
+                   "compute_ms": self.compute.summary(), "latency_ms": self.latency.summary()}
+        if plant_step:
+            summary["plant_step_ms"] = self.plant_step.summary()
+        return summary
 
 
 class SlackCollector:
