@@ -67,7 +67,7 @@ class HardwareRig(Rig):
         # monitored chamber has been out of tolerance (board clock of the ACK) [s]
         self._commanded_bar: tuple[float, float, float] | None = None
         self._deviating_since: list[float | None] = [None, None, None]
-        #: The disturbance on the emulated bench's plant (issue 11: the tip mass works there).
+        #: The disturbance on the emulated bench's plant (a tip mass works there too).
         self.disturbance: Disturbance | None = None
 
     @property

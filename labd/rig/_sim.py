@@ -180,7 +180,7 @@ class SimRig(Rig):
     def prepare(self, until_s: float) -> bool:
         """Compute the plant's motion until ``until_s`` under the present command, ahead.
 
-        The loop calls it right after a tick, in the slack (issue 12): the plant then moves
+        The loop calls it right after a tick, in the slack: the plant then moves
         between ticks, as the bench's does, and the next tick's ``advance(until_s)`` only
         adopts the result. A new command, a vent, a disturbance or a new plant before then
         discards it (the tick then steps the plant itself, under what is in force).

@@ -106,7 +106,7 @@ class ControllerSection(_Strict):
     D0: NonNegative | None = None
     u_min: float = 0.0
     u_max: float = math.inf
-    #: Law (29) only: where xi starts (``labd.control.CompactController``; issue 17).
+    #: Law (29) only: where xi starts (``labd.control.CompactController``).
     estimate_start: EstimateStart = "bumpless"
 
     @model_validator(mode="after")

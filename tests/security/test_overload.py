@@ -10,8 +10,10 @@ from __future__ import annotations
 import asyncio
 import json
 import resource
+import shutil
 import socket
 import time
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
@@ -19,6 +21,8 @@ import pytest
 import websockets
 from processes import children, command_line, processes_running, resident_kib
 from served import Served
+
+from labd.runs import RunRecorder, Snapshot, State
 
 AUTH_HEADER = "Authorization: Bearer integration-token\r\n"
 
@@ -184,21 +188,27 @@ def test_run_metadata_is_bounded_and_stays_out_of_the_status(served) -> None:
 
 
 def fabricate_runs(data_dir: Path, count: int) -> list[str]:
-    """Finished run folders as the recorder leaves them (no index: the daemon builds it)."""
-    runs = data_dir / "runs"
+    """Finished run folders as the recorder leaves them (no index: the daemon builds it).
+
+    The recorder writes one run of 40 rows; the others are copies of its folder under later
+    ids and start times (a thousand runs through the recorder spend a minute in ``fsync``).
+    """
+    first = datetime.fromtimestamp(1_700_000_000, UTC)
+    recorder = RunRecorder(data_dir.parent / "template", wall_clock=lambda: first)
+    recorder.start({"profile": "sim"})
+    for tick in range(40):
+        recorder.record(Snapshot(t=0.025 * tick, tick=tick, state=State.IDLE, theta=0.0,
+                                 theta_d=0.0, theta_dot=0.0, phi=0.0, phi_d=0.0, u=0.0))
+    template = recorder.stop().path
     ids = []
     for i in range(count):
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(1_700_000_000 + 60 * i))
-        run_id = f"{stamp}-{i % 65536:04x}"
-        folder = runs / run_id
-        folder.mkdir(parents=True)
-        started = time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime(1_700_000_000 + 60 * i))
-        (folder / "metadata.json").write_text(json.dumps(
-            {"id": run_id, "started_at": started, "note": f"run {i}", "profile": "sim"}))
-        (folder / "exit.json").write_text(json.dumps(
-            {"status": "stopped", "ended_at": started, "rows_written": 40,
-             "rows_dropped": 0}))
-        (folder / "samples.csv").write_text("t,tick\n" + "0.0,1\n" * 40)
+        started = first + timedelta(minutes=i)
+        run_id = f"{started:%Y%m%dT%H%M%SZ}-{i % 65536:04x}"
+        folder = data_dir / "runs" / run_id
+        shutil.copytree(template, folder)
+        metadata = json.loads((folder / "metadata.json").read_text())
+        metadata.update(id=run_id, started_at=started.isoformat(), note=f"run {i}")
+        (folder / "metadata.json").write_text(json.dumps(metadata))
         ids.append(run_id)
     return ids
 

@@ -1,6 +1,6 @@
 """The e-stop's own door: ``POST /api/estop`` answered by the control process itself.
 
-Every load of issue 10 lands on the API process's port (floods of connections, huge bodies,
+Every load a client can make lands on the API process's port (floods of connections, huge bodies,
 hundreds of WebSocket clients); an e-stop queued behind them on that port waits for them,
 however the API process is tuned. This listener belongs to the control process (SCHED_FIFO
 where allowed), has its own small accept queue and speaks only as much HTTP/1.1 as one

@@ -48,7 +48,7 @@ class ControllerRejected(ValueError):
         self.field = field
 
 
-# -- law settings (issue 17): named choices that are not gains --------------------------------
+# -- law settings: named choices that are not gains -----------------------------------------
 
 #: Settings each law accepts, and their values (the first is the default).
 SETTING_VALUES: dict[str, dict[str, tuple[str, ...]]] = {
@@ -192,7 +192,7 @@ def stability_warnings(
     return warnings
 
 
-# -- open loop (issue 16: identification) ---------------------------------------------------
+# -- open loop (the identification's mode) ---------------------------------------------------
 
 
 class OpenLoopPressures(Controller):
