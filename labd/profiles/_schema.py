@@ -268,7 +268,7 @@ def static_theta_range_rad(
 class Profile(ConfinedModel):
     """A whole hardware profile: which tier runs, the model, and each device's settings.
 
-    Tiers (design/ARCHITECTURE.md): ``sim`` steps the plant in-process (no bytes);
+    Tiers (ARCHITECTURE.md): ``sim`` steps the plant in-process (no bytes);
     ``emulated`` runs the real drivers against the emulators on ptys; ``bench`` talks to the
     real tracker and board on the ports named here.
     """
