@@ -8,14 +8,12 @@ before anything runs; errors name the file and the dotted key (``ScenarioError``
 
 from __future__ import annotations
 
-import math
-import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
-from labd.core import ScenarioError
+from labd.scenarios import StrictTable, file_error, read_toml, within_claim
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -32,11 +30,9 @@ EXPERIMENT_QUANTITIES: frozenset[str] = frozenset({
 })
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
 
 
-class MountingSection(_Strict):
+class MountingSection(StrictTable):
     """``[mounting]``: gravity relative to the bending plane (the loading picture).
 
     ``"against_bending"``: horizontal manipulator bending upwards, gravity in the bending
@@ -49,7 +45,7 @@ class MountingSection(_Strict):
     g_m_s2: NonNegative = 9.81
 
 
-class LoadSection(_Strict):
+class LoadSection(StrictTable):
     """``[load]``: a point mass at the tip and when it is attached."""
 
     tip_mass_kg: NonNegative = 0.0
@@ -67,7 +63,7 @@ class LoadSection(_Strict):
         return self
 
 
-class ControllerSection(_Strict):
+class ControllerSection(StrictTable):
     """``[controller]``: the law and its gains by the paper's names, in the paper's N mm units."""
 
     kind: Literal["compact", "pid"]
@@ -112,7 +108,7 @@ class ControllerSection(_Strict):
         return gains
 
 
-class ProtocolSection(_Strict):
+class ProtocolSection(StrictTable):
     """``[protocol]``: each setpoint is one step from rest, repeated ``repeats`` times.
 
     Before every step the chambers are vented for ``rest_s`` (the plant settles under its
@@ -136,7 +132,7 @@ class ProtocolSection(_Strict):
         return self
 
 
-class ExperimentClaim(_Strict):
+class ExperimentClaim(StrictTable):
     """``[[paper]]``: one thing the paper reports and the tolerance it is checked with.
 
     ``reference`` names another experiment: the quantity becomes this experiment's divided
@@ -171,20 +167,11 @@ class ExperimentClaim(_Strict):
 
     def holds(self, measured: float) -> bool:
         """Whether labd's number agrees with the claim."""
-        if not math.isfinite(measured):
-            return False
-        ok = True
-        if self.value is not None:
-            assert self.tolerance is not None
-            ok = abs(measured - self.value) <= self.tolerance
-        if self.at_least is not None:
-            ok = ok and measured >= self.at_least
-        if self.at_most is not None:
-            ok = ok and measured <= self.at_most
-        return ok
+        allowed = self.tolerance if self.tolerance is not None else 0.0
+        return within_claim(measured, self.value, allowed, self.at_least, self.at_most)
 
 
-class Experiment(_Strict):
+class Experiment(StrictTable):
     """One experiment file."""
 
     title: str = ""
@@ -198,7 +185,7 @@ class Experiment(_Strict):
     load: LoadSection = LoadSection()
     controller: ControllerSection
     protocol: ProtocolSection
-    paper: list[ExperimentClaim] = []
+    paper: list[ExperimentClaim] = Field(default_factory=list)
 
     @property
     def panel_key(self) -> str:
@@ -209,19 +196,8 @@ class Experiment(_Strict):
 def load_experiment(path: str | Path) -> Experiment:
     """Read and validate an experiment file; ``ScenarioError`` names file and key."""
     path = Path(path)
-    try:
-        with path.open("rb") as handle:
-            raw: dict[str, Any] = tomllib.load(handle)
-    except FileNotFoundError as exc:
-        raise ScenarioError(path, "", "no such file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(path, "", f"not valid TOML: {exc}") from exc
+    raw = read_toml(path)
     try:
         return Experiment.model_validate(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(part) for part in first["loc"]) or "(top level)"
-        message = ("unknown key" if first["type"] == "extra_forbidden" else
-                   "required key is missing" if first["type"] == "missing" else
-                   str(first["msg"]).removeprefix("Value error, "))
-        raise ScenarioError(path, key, message) from exc
+        raise file_error(path, exc) from exc

@@ -20,6 +20,7 @@ from labd.experiments._run import (
     run_experiment,
     trace_rows,
 )
+from labd.scenarios import plain_table
 
 
 def experiments_dir() -> Path:
@@ -147,10 +148,5 @@ def _slug(text: str) -> str:
 def format_experiment_table(rows: list[ExperimentRow]) -> str:
     """A plain-text table: figure, experiment, quantity, paper, labd, ok."""
     header = ("figure", "experiment", "quantity", "paper", "labd", "ok")
-    body = [(r.figure, r.experiment, r.quantity, r.paper, f"{r.labd:.4g}", r.verdict)
-            for r in rows]
-    widths = [max(len(str(x)) for x in column) for column in zip(header, *body, strict=True)]
-    lines = ["  ".join(str(x).ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
-             for line in (header, *body)]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
+    return plain_table(header, [(r.figure, r.experiment, r.quantity, r.paper, f"{r.labd:.4g}",
+                                 r.verdict) for r in rows])

@@ -30,11 +30,49 @@ NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
-class _Strict(BaseModel):
+class StrictTable(BaseModel):
+    """A table of a TOML file: unknown keys refused, values frozen once validated."""
+
     model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
 
 
-class PlantSection(_Strict):
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML file's contents; ``ScenarioError`` when it is missing or not TOML."""
+    try:
+        with path.open("rb") as handle:
+            raw: dict[str, Any] = tomllib.load(handle)
+    except FileNotFoundError as exc:
+        raise ScenarioError(path, "", "no such file") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(path, "", f"not valid TOML: {exc}") from exc
+    return raw
+
+
+def file_error(path: Path, exc: ValidationError) -> ScenarioError:
+    """The first of a file's validation errors, naming its dotted key, in words."""
+    first = exc.errors()[0]
+    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    return ScenarioError(path, key, _describe(first))
+
+
+def within_claim(measured: float, value: float | None, allowed: float, at_least: float | None,
+                 at_most: float | None) -> bool:
+    """Whether ``measured`` is finite, within ``allowed`` of ``value`` and within the bounds."""
+    if not math.isfinite(measured):
+        return False
+    ok = True
+    if value is not None:
+        ok = abs(measured - value) <= allowed
+    if at_least is not None:
+        ok = ok and measured >= at_least
+    if at_most is not None:
+        ok = ok and measured <= at_most
+    return ok
+
+
+class PlantSection(StrictTable):
     """``[plant]``: the simulated manipulator (SI units, as the paper gives them)."""
 
     n: Annotated[int, Field(ge=1, le=100)] = 3
@@ -62,7 +100,7 @@ class PlantSection(_Strict):
         )
 
 
-class DisturbanceSection(_Strict):
+class DisturbanceSection(StrictTable):
     """``[disturbance]``: what pushes the manipulator, and from when."""
 
     kind: Literal["none", "tip_moment", "tip_force", "gravity"] = "none"
@@ -81,7 +119,7 @@ class DisturbanceSection(_Strict):
         return Disturbance(self.kind, self.value, self.onset_s, self.mounting)
 
 
-class ControllerSection(_Strict):
+class ControllerSection(StrictTable):
     """``[controller]``: the law and its gains by the paper's names.
 
     ``k`` and ``D0`` are the controller's belief of the plant (default: the plant's own),
@@ -151,14 +189,14 @@ class ControllerSection(_Strict):
         )
 
 
-class SetpointSection(_Strict):
+class SetpointSection(StrictTable):
     """``[setpoint]``: the desired tip rotation [rad], stepped at t = 0."""
 
     theta: Finite
     theta_star: Finite | None = None
 
 
-class PaperClaim(_Strict):
+class PaperClaim(StrictTable):
     """``[[paper]]``: one thing the paper reports, checked against labd's number.
 
     Either ``value`` (with ``tolerance``, absolute, or ``relative_tolerance``) or bounds
@@ -185,22 +223,13 @@ class PaperClaim(_Strict):
 
     def holds(self, measured: float) -> bool:
         """Whether labd's number agrees with the claim."""
-        if not math.isfinite(measured):
-            return False
-        ok = True
-        if self.value is not None:
-            allowed = self.tolerance if self.tolerance is not None else 0.0
-            if self.relative_tolerance is not None:
-                allowed = max(allowed, self.relative_tolerance * abs(self.value))
-            ok = abs(measured - self.value) <= allowed
-        if self.at_least is not None:
-            ok = ok and measured >= self.at_least
-        if self.at_most is not None:
-            ok = ok and measured <= self.at_most
-        return ok
+        allowed = self.tolerance if self.tolerance is not None else 0.0
+        if self.value is not None and self.relative_tolerance is not None:
+            allowed = max(allowed, self.relative_tolerance * abs(self.value))
+        return within_claim(measured, self.value, allowed, self.at_least, self.at_most)
 
 
-class Scenario(_Strict):
+class Scenario(StrictTable):
     """One scenario file."""
 
     title: str = ""
@@ -232,14 +261,7 @@ class Scenario(_Strict):
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; ``ScenarioError`` names file and key."""
     path = Path(path)
-    try:
-        with path.open("rb") as handle:
-            raw: dict[str, Any] = tomllib.load(handle)
-    except FileNotFoundError as exc:
-        raise ScenarioError(path, "", "no such file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(path, "", f"not valid TOML: {exc}") from exc
-    return validate_scenario(raw, path)
+    return validate_scenario(read_toml(path), path)
 
 
 def validate_scenario(raw: dict[str, Any], path: str | Path) -> Scenario:
@@ -258,9 +280,7 @@ def validate_scenario(raw: dict[str, Any], path: str | Path) -> Scenario:
     except ScenarioError:
         raise
     except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(part) for part in first["loc"]) or "(top level)"
-        raise ScenarioError(path, key, _describe(first)) from exc
+        raise file_error(path, exc) from exc
     except ValueError as exc:
         raise ScenarioError(path, "controller", str(exc)) from exc
     return scenario

@@ -98,8 +98,12 @@ def reproduce(
 def format_table(rows: list[ReproductionRow]) -> str:
     """A plain-text table: figure, scenario, quantity, paper, labd, agreement."""
     header = ("figure", "scenario", "quantity", "paper", "labd", "ok")
-    body = [(r.figure, r.scenario, r.quantity, r.paper, f"{r.labd:.4g}",
-             "yes" if r.agrees else "NO") for r in rows]
+    return plain_table(header, [(r.figure, r.scenario, r.quantity, r.paper, f"{r.labd:.4g}",
+                                 "yes" if r.agrees else "NO") for r in rows])
+
+
+def plain_table(header: tuple[str, ...], body: list[tuple[str, ...]]) -> str:
+    """Columns padded to their widest cell, a rule under the header."""
     widths = [max(len(str(x)) for x in column) for column in zip(header, *body, strict=True)]
     lines = ["  ".join(str(x).ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
              for line in (header, *body)]
