@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
-import socket
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-from pydantic import ValidationError
 
 from labd import __version__
 from labd.core import (
@@ -35,28 +32,39 @@ from labd.core import (
     raise_thread_priority,
     unlock_memory,
 )
-from labd.daemon._controllers import ControllerRejected
-from labd.daemon._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
-from labd.daemon._estop_door import EstopDoor
-from labd.daemon._loop import Daemon, SetpointRefused, TransitionRefused
-from labd.daemon._messages import (
-    MAX_REQUEST_BYTES,
-    OPS,
-    ControllerUpdate,
-    DisturbanceUpdate,
-    RunStart,
-    SetpointUpdate,
-)
-from labd.daemon._processes import bind_listener
-from labd.daemon._recorder import RecordingError, RunRecorder
+from labd.daemon._child import bind_listener
 from labd.daemon._settings import Settings
-from labd.daemon._snapshot import Snapshot, finite_json
-from labd.daemon._timing import SlackCollector
+from labd.daemon.channel import (
+    MAX_REQUEST_BYTES,
+    ArmRequest,
+    ChannelRefusal,
+    ControllerRequest,
+    DisarmRequest,
+    DisturbanceRequest,
+    EstopRequest,
+    ResetEstopRequest,
+    RunStartRequest,
+    RunStopRequest,
+    SetpointRequest,
+    StatusRequest,
+    SubscribeRequest,
+    decode_request,
+    encode_refusal,
+    encode_reply,
+    encode_snapshot,
+    encode_status,
+)
+from labd.daemon.control._estop_door import MAX_CONNECTIONS as DOOR_BACKLOG
+from labd.daemon.control._estop_door import EstopDoor
+from labd.daemon.control._laws import ControllerRejected
+from labd.daemon.control._loop import Daemon, SetpointRefused, TransitionRefused
+from labd.daemon.control._timing import SlackCollector
 from labd.model import Disturbance
 from labd.profiles import Profile
 from labd.rig import SimRig, build_rig
+from labd.runs import RecordingError, RunRecorder, Snapshot, finite_json
 
-__all__ = ["ControlService", "ControlSocketBusy", "control_socket_path", "send_estop"]
+__all__ = ["ControlService", "ControlSocketBusy"]
 
 log = logging.getLogger("labd.control")
 
@@ -73,22 +81,6 @@ class ControlSocketBusy(RuntimeError):
     """Another control process answers on this data folder's socket."""
 
 
-def control_socket_path(data_dir: Path) -> Path:
-    """Where the control process of ``data_dir`` listens (``labd estop`` looks there too).
-
-    ``<data_dir>/control.sock``, or a short path under the temporary folder when that one is
-    longer than a Unix socket's address allows (108 bytes).
-    """
-    path = Path(data_dir).absolute() / "control.sock"
-    if len(os.fsencode(path)) < 100:
-        return path
-    import hashlib
-    import tempfile
-
-    digest = hashlib.sha256(os.fsencode(path)).hexdigest()[:16]
-    return Path(tempfile.gettempdir()) / f"labd-{os.getuid()}-{digest}.sock"
-
-
 @dataclass(eq=False)
 class _Link:
     writer: asyncio.StreamWriter
@@ -98,10 +90,9 @@ class _Link:
     backlogged_since: float | None = None
     tasks: set[asyncio.Task[None]] = field(default_factory=set)
 
-    def send(self, message: dict[str, Any]) -> None:
+    def write(self, line: bytes) -> None:
         if not self.writer.is_closing():
-            data = json.dumps(message, allow_nan=False, default=str).encode() + b"\n"
-            self.writer.write(data)
+            self.writer.write(line)
 
 
 class ControlService:
@@ -131,6 +122,14 @@ class ControlService:
         self._status_every = max(1, round(STATUS_PERIOD_S * profile.loop.rate_hz))
         self._ticks_to_status = self._status_every
         self.garbage = SlackCollector()
+        #: Who answers each request of the channel's union (``subscribe`` is the link's own).
+        self._handlers: dict[type, Callable[[Any, str | None], Awaitable[Any]]] = {
+            StatusRequest: self._status, EstopRequest: self._estop,
+            ArmRequest: self._transition, DisarmRequest: self._transition,
+            ResetEstopRequest: self._transition, SetpointRequest: self._setpoint,
+            ControllerRequest: self._controller, DisturbanceRequest: self._set_disturbance,
+            RunStartRequest: self._start_run, RunStopRequest: self._stop_run,
+        }
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -267,16 +266,14 @@ class ControlService:
         subscribed = [link for link in self._links if link.subscribed]
         if not subscribed:
             return
-        data = (b'{"snapshot":' + json.dumps(snapshot.to_json(), allow_nan=False).encode()
-                + b"}\n")
+        data = encode_snapshot(snapshot.to_json())
         # A change of state, fault or saturation goes out as a status at once, not at the
         # next of the five a second: a saturation may last only a few ticks.
         edge = (snapshot.state, snapshot.fault, getattr(snapshot, "saturation", None))
         if edge != self._last_edge:
             self._last_edge = edge
             with contextlib.suppress(Exception):
-                data += json.dumps({"status": self.status()}, allow_nan=False,
-                                   default=str).encode() + b"\n"
+                data += encode_status(self.status())
         for link in subscribed:
             transport = link.writer.transport
             if transport.is_closing():
@@ -300,7 +297,7 @@ class ControlService:
             if link.subscribed and link.writer.transport.get_write_buffer_size() < (
                     BACKLOG_BYTES):
                 with contextlib.suppress(Exception):
-                    link.send({"status": self.status(refresh_timing=True)})
+                    link.write(encode_status(self.status(refresh_timing=True)))
 
     # -- requests -------------------------------------------------------------------------
 
@@ -341,87 +338,73 @@ class ControlService:
     async def _answer(self, link: _Link, line: bytes) -> None:
         request_id: Any = None
         try:
-            request = json.loads(line)
-            if not isinstance(request, dict):
-                raise ValueError("a request is a JSON object")
-            request_id = request.get("id")
-            op = request.get("op")
-            if op not in OPS:
-                raise _Refusal(400, f"unknown op {op!r}")
-            client = request.get("client")
-            client = str(client)[:200] if client is not None else None
-            args = request.get("args") or {}
-            if not isinstance(args, dict):
-                raise _Refusal(400, "args must be an object")
-            if op == "subscribe":
+            incoming = decode_request(line)
+            request_id = incoming.id
+            request = incoming.request
+            if isinstance(request, SubscribeRequest):
                 link.subscribed = True
-                link.name = str(args.get("name", link.name))[:64]
+                if request.args.name is not None:
+                    link.name = str(request.args.name)[:64]
                 result: Any = {"version": __version__, "pid": os.getpid()}
             else:
-                result = await self._do(op, args, client)
-            reply: dict[str, Any] = {"reply": request_id, "ok": True, "result": result,
-                                     "status": self.status()}
-        except _Refusal as exc:
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": exc.status, "detail": exc.detail}}
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            reply = {"reply": request_id, "ok": False, "error": {"status": 422, "detail": {
-                "field": ".".join(str(p) for p in first["loc"]), "message": first["msg"]}}}
+                result = await self._handlers[type(request)](request, incoming.client)
+            reply = encode_reply(request_id, result, self.status())
+        except ChannelRefusal as exc:
+            reply = encode_refusal(exc.request_id if request_id is None else request_id,
+                                   exc.status, exc.detail)
         except ValueError as exc:
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": 400, "detail": f"bad request line: {exc}"}}
+            reply = encode_refusal(request_id, 400, f"bad request line: {exc}")
         except Exception as exc:  # a bug answering one request must not take the link down
             log.exception("control request failed")
-            reply = {"reply": request_id, "ok": False,
-                     "error": {"status": 500, "detail": f"internal error: {exc!r}"}}
-        link.send(reply)
+            reply = encode_refusal(request_id, 500, f"internal error: {exc!r}")
+        link.write(reply)
 
-    async def _do(self, op: str, args: dict[str, Any], client: str | None) -> Any:
-        daemon = self.daemon
-        assert daemon is not None
-        if op == "estop":
-            return {"state": daemon.estop(client).value,
-                    "vented_monotonic_s": daemon.vented_monotonic_s}
-        if op in ("arm", "disarm", "reset_estop"):
-            try:
-                return {"state": getattr(daemon, op)(client).value}
-            except TransitionRefused as exc:
-                raise _Refusal(409, str(exc)) from exc
-        if op == "status":
-            return None
-        if op == "setpoint":
-            body = SetpointUpdate.model_validate(args)
-            try:
-                sp = daemon.set_setpoint(body.theta_rad, body.phi_rad, body.ramp_s, client)
-            except SetpointRefused as exc:  # outside the profile's safe envelope
-                raise _Refusal(422, {"field": exc.field, "message": str(exc)}) from exc
-            return {"setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad,
-                                 "ramp_s": sp.ramp_s}, "warnings": sp.warnings}
-        if op == "controller":
-            update = ControllerUpdate.model_validate(args)
-            try:
-                warnings = daemon.set_controller(update.kind, dict(update.gains), client,
-                                                 settings=dict(update.settings))
-            except ControllerRejected as exc:
-                raise _Refusal(422, {"field": exc.field, "message": str(exc)}) from exc
-            return {"controller": controller_json(daemon), "warnings": warnings}
-        if op == "disturbance":
-            return await self._set_disturbance(DisturbanceUpdate.model_validate(args), client)
-        if op == "run_start":
-            return await self._start_run(RunStart.model_validate(args), client)
-        if op == "run_stop":
-            return await self._stop_run()
-        raise _Refusal(400, f"unknown op {op!r}")
+    # -- one handler per request (``_handlers``); a refusal is a ChannelRefusal ------------
 
-    async def _set_disturbance(self, body: DisturbanceUpdate, client: str | None) -> Any:
-        daemon = self.daemon
-        assert daemon is not None
+    def _running(self) -> Daemon:
+        assert self.daemon is not None, "requests are served only once the loop exists"
+        return self.daemon
+
+    async def _estop(self, request: EstopRequest, client: str | None) -> Any:
+        daemon = self._running()
+        return {"state": daemon.estop(client).value,
+                "vented_monotonic_s": daemon.vented_monotonic_s}
+
+    async def _transition(self, request: ArmRequest | DisarmRequest | ResetEstopRequest,
+                          client: str | None) -> Any:
+        try:
+            return {"state": getattr(self._running(), request.op)(client).value}
+        except TransitionRefused as exc:
+            raise ChannelRefusal(409, str(exc)) from exc
+
+    async def _status(self, request: StatusRequest, client: str | None) -> Any:
+        return None
+
+    async def _setpoint(self, request: SetpointRequest, client: str | None) -> Any:
+        body = request.args
+        try:
+            sp = self._running().set_setpoint(body.theta_rad, body.phi_rad, body.ramp_s, client)
+        except SetpointRefused as exc:  # outside the profile's safe envelope
+            raise ChannelRefusal(422, {"field": exc.field, "message": str(exc)}) from exc
+        return {"setpoint": {"theta_rad": sp.theta_rad, "phi_rad": sp.phi_rad,
+                             "ramp_s": sp.ramp_s}, "warnings": sp.warnings}
+
+    async def _controller(self, request: ControllerRequest, client: str | None) -> Any:
+        update, daemon = request.args, self._running()
+        try:
+            warnings = daemon.set_controller(update.kind, dict(update.gains), client,
+                                             settings=dict(update.settings))
+        except ControllerRejected as exc:
+            raise ChannelRefusal(422, {"field": exc.field, "message": str(exc)}) from exc
+        return {"controller": controller_json(daemon), "warnings": warnings}
+
+    async def _set_disturbance(self, request: DisturbanceRequest, client: str | None) -> Any:
+        body, daemon = request.args, self._running()
         rig = daemon.rig
         if not (isinstance(rig, SimRig) or rig.takes_disturbance):
-            raise _Refusal(409, "disturbances can be set on simulated profiles only")
+            raise ChannelRefusal(409, "disturbances can be set on simulated profiles only")
         if body.kind == "gravity" and body.value < 0:
-            raise _Refusal(422, {"field": "value", "message":
+            raise ChannelRefusal(422, {"field": "value", "message":
                                  "gravity value is a magnitude; use mounting for the sign"})
         if isinstance(rig, SimRig):
             onset = rig.plant_time_s(daemon.clock()) + body.onset_s
@@ -431,15 +414,15 @@ class ControlService:
                 await rig.set_disturbance_after(
                     Disturbance(body.kind, body.value, body.onset_s, body.mounting))
             except (RuntimeError, ValueError) as exc:
-                raise _Refusal(503, str(exc)) from exc
+                raise ChannelRefusal(503, str(exc)) from exc
         detail = {"kind": body.kind, "value": body.value, "onset_s": body.onset_s,
                   "mounting": body.mounting}
         daemon._event("disturbance", detail, client)
         return {"disturbance": detail}
 
-    async def _start_run(self, body: RunStart, client: str | None) -> Any:
-        daemon, recorder = self.daemon, self.recorder
-        assert daemon is not None and recorder is not None
+    async def _start_run(self, request: RunStartRequest, client: str | None) -> Any:
+        body, daemon, recorder = request.args, self._running(), self.recorder
+        assert recorder is not None
         metadata = {
             "profile": daemon.profile.name, "tier": daemon.profile.tier,
             "simulated": daemon.rig.simulated, "labd_version": __version__,
@@ -454,20 +437,20 @@ class ControlService:
             run = await asyncio.to_thread(recorder.start, metadata, note=body.note,
                                           user_metadata=body.metadata)
         except RecordingError as exc:
-            raise _Refusal(409, str(exc)) from exc
+            raise ChannelRefusal(409, str(exc)) from exc
         except ValueError as exc:
-            raise _Refusal(422, {"field": "metadata", "message": str(exc)}) from exc
+            raise ChannelRefusal(422, {"field": "metadata", "message": str(exc)}) from exc
         return run.to_json()
 
-    async def _stop_run(self) -> Any:
+    async def _stop_run(self, request: RunStopRequest, client: str | None) -> Any:
         recorder = self.recorder
         assert recorder is not None
         if recorder.current is None:
-            raise _Refusal(409, "no run is recording")
+            raise ChannelRefusal(409, "no run is recording")
         try:
             run = await asyncio.to_thread(recorder.stop, "stopped")
         except RecordingError as exc:
-            raise _Refusal(409, str(exc)) from exc
+            raise ChannelRefusal(409, str(exc)) from exc
         return run.to_json()
 
     # -- status ---------------------------------------------------------------------------
@@ -478,11 +461,8 @@ class ControlService:
         assert daemon is not None
         if refresh_timing or not self._timing:
             # Percentiles over a minute of ticks: five times a second, not per request.
-            self._timing = {"period_error_ms": daemon.period_error.summary(),
-                            "compute_ms": daemon.compute.summary(),
-                            "latency_ms": daemon.latency.summary()}
-            if isinstance(daemon.rig, SimRig):  # its step runs between ticks, not in them
-                self._timing["plant_step_ms"] = daemon.plant_step.summary()
+            # A sim rig's plant steps between ticks, not in them: its own figure.
+            self._timing = daemon.stats.summary(plant_step=isinstance(daemon.rig, SimRig))
         s = daemon.last
         u, actuation = daemon.command
         sp = daemon.setpoint
@@ -509,10 +489,12 @@ class ControlService:
             "command": {"u": u, "pressures_bar": list(actuation.pressures_bar),
                         "voltages_v": list(actuation.voltages_v)},
             "estimate": s.estimate if s else None,
-            "timing": {**self._timing, "overruns": daemon.overruns, "ticks": daemon.ticks,
+            "timing": {**self._timing, "overruns": daemon.stats.overruns,
+                       "ticks": daemon.stats.ticks,
                        # Ticks rehearsed just before their deadline (Daemon.rehearse), ticks
                        # with too little time left for it, collections run between ticks.
-                       "rehearsed": daemon.rehearsals, "not_rehearsed": daemon.rehearsals_skipped,
+                       "rehearsed": daemon.stats.rehearsals,
+                       "not_rehearsed": daemon.stats.rehearsals_skipped,
                        "gc_between_ticks": list(self.garbage.collections)},
             "faults": [{"t": f.t, "reason": f.reason} for f in daemon.faults[-20:]],
             "fault": daemon.fault,
@@ -541,40 +523,7 @@ class ControlService:
         return status
 
 
-class _Refusal(Exception):
-    def __init__(self, status: int, detail: Any) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
-
-
 def controller_json(daemon: Daemon) -> dict[str, Any]:
     """The active law, its gains and its stability warnings."""
     return {"kind": daemon.controller.kind, "gains": daemon.controller.gains(),
             "settings": daemon.controller.settings(), "warnings": daemon.warnings}
-
-
-def ask_control(socket_path: Path, op: str, client: str | None = None,
-                timeout_s: float = 2.0) -> dict[str, Any]:
-    """One request through the control socket, without asyncio or HTTP; returns the reply.
-
-    Raises ``OSError`` when no control process listens there.
-    """
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
-        sock.settimeout(timeout_s)
-        sock.connect(str(socket_path))
-        sock.sendall(json.dumps({"id": 1, "op": op, "client": client}).encode() + b"\n")
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = sock.recv(65536)
-            if not chunk:
-                raise ConnectionError("the control process closed the link")
-            data += chunk
-            # Snapshots are sent only to subscribed links: the first line is the reply.
-    reply: dict[str, Any] = json.loads(data.split(b"\n", 1)[0])
-    return reply
-
-
-def send_estop(socket_path: Path, client: str, timeout_s: float = 2.0) -> dict[str, Any]:
-    """E-stop through the control socket (``labd estop``); returns the reply."""
-    return ask_control(socket_path, "estop", client, timeout_s)
