@@ -8,6 +8,7 @@ from labd.core._errors import (
     ProfileError,
     ScenarioError,
 )
+from labd.core._limits import DISTURBANCE_LIMITS, disturbance_value_problem
 from labd.core._net import host_of, is_loopback, same_origin_refusal
 from labd.core._realtime import (
     LOOP_PRIORITY,
@@ -22,6 +23,7 @@ from labd.core._toml import MAX_TOML_KEY_CHARS, MAX_TOML_NESTING, TomlBoundsErro
 from labd.core._types import Measurement, Reference
 
 __all__ = [
+    "DISTURBANCE_LIMITS",
     "LOOP_PRIORITY",
     "MAX_TOML_KEY_CHARS",
     "MAX_TOML_NESTING",
@@ -37,6 +39,7 @@ __all__ = [
     "WakeupLatency",
     "build_commit",
     "build_info",
+    "disturbance_value_problem",
     "host_of",
     "is_loopback",
     "loads_bounded",

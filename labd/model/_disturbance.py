@@ -12,11 +12,13 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import fsolve
 
+from labd.core import disturbance_value_problem
 from labd.model._chain import Chain, Vector
 
 DisturbanceKind = Literal["none", "tip_moment", "tip_force", "gravity"]
 Mounting = Literal["up", "down"]
 DISTURBANCE_KINDS: tuple[str, ...] = ("none", "tip_moment", "tip_force", "gravity")
+
 
 
 def tip_moment_direction(chain: Chain, q: Vector) -> Vector:
@@ -66,10 +68,11 @@ class Disturbance:
     def __post_init__(self) -> None:
         if self.kind not in DISTURBANCE_KINDS:
             raise ValueError(f"unknown disturbance kind {self.kind!r}")
-        if not np.isfinite(self.value) or not np.isfinite(self.onset_s):
-            raise ValueError("disturbance value and onset must be finite")
-        if self.kind == "gravity" and self.value < 0:
-            raise ValueError("gravity value is an acceleration magnitude; use mounting for sign")
+        if not np.isfinite(self.onset_s):
+            raise ValueError("disturbance onset must be finite")
+        problem = disturbance_value_problem(self.kind, self.value)
+        if problem is not None:
+            raise ValueError(problem)
 
     @property
     def d0(self) -> float:

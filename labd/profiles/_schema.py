@@ -14,6 +14,8 @@ from typing import Annotated, Literal, Self
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
+from labd.core import disturbance_value_problem
+
 Tier = Literal["sim", "emulated", "bench"]
 DisturbanceKindName = Literal["none", "tip_moment", "tip_force", "gravity"]
 
@@ -170,6 +172,13 @@ class DisturbanceProfile(ConfinedModel):
     value: Finite = 0.0
     onset_s: NonNegative = 0.0
     mounting: Literal["up", "down"] = "up"
+
+    @model_validator(mode="after")
+    def _physical_value(self) -> DisturbanceProfile:
+        problem = disturbance_value_problem(self.kind, self.value)
+        if problem is not None:
+            raise ValueError(problem)
+        return self
 
 
 class EmulatorProfile(ConfinedModel):

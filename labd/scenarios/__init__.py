@@ -2,6 +2,7 @@
 
 from labd.scenarios._closed_loop import SolverName, Trajectory, simulate
 from labd.scenarios._files import (
+    MAX_SAMPLES,
     ControllerSection,
     PaperClaim,
     Scenario,
@@ -18,6 +19,7 @@ from labd.scenarios._reproduce import (
 from labd.scenarios._run import ScenarioResult, run_scenario, write_outputs
 
 __all__ = [
+    "MAX_SAMPLES",
     "ControllerSection",
     "PaperClaim",
     "ReproductionRow",

@@ -21,7 +21,13 @@ from labd.control import (
     OutputLimits,
     PIDController,
 )
-from labd.core import Reference, ScenarioError, TomlBoundsError, loads_bounded
+from labd.core import (
+    Reference,
+    ScenarioError,
+    TomlBoundsError,
+    disturbance_value_problem,
+    loads_bounded,
+)
 from labd.model import Chain, Disturbance
 from labd.scenarios._metrics import SUMMARY_QUANTITIES
 
@@ -71,9 +77,12 @@ class DisturbanceSection(_Strict):
     mounting: Literal["up", "down"] = "up"
 
     @model_validator(mode="after")
-    def _gravity_magnitude(self) -> DisturbanceSection:
+    def _physical_value(self) -> DisturbanceSection:
         if self.kind == "gravity" and self.value < 0:
             raise ValueError("gravity value is an acceleration magnitude; set mounting instead")
+        problem = disturbance_value_problem(self.kind, self.value)
+        if problem is not None:
+            raise ValueError(problem)
         return self
 
     def disturbance(self) -> Disturbance:
@@ -200,6 +209,11 @@ class PaperClaim(_Strict):
         return ok
 
 
+#: The most samples one simulated run may record: an hour at 3.6 ms (ten times the default
+#: sample period's hour); beyond it a run's trajectory no longer fits a lab PC's memory.
+MAX_SAMPLES = 1_000_000
+
+
 class Scenario(_Strict):
     """One scenario file."""
 
@@ -286,6 +300,11 @@ def _refusal(scenario: Scenario) -> tuple[str, str] | None:
         users = sorted(law for law, keys in LAW_KEYS.items() if key in keys)
         return (f"controller.{key}",
                 f"the {controller.kind} law has no {key} (it belongs to {', '.join(users)})")
+    samples = scenario.duration_s / scenario.sample_period_s
+    if samples > MAX_SAMPLES:
+        return ("sample_period_s",
+                f"{scenario.sample_period_s:g} s over duration_s = {scenario.duration_s:g} s "
+                f"makes {samples:.3g} samples, more than the {MAX_SAMPLES} a run may record")
     disturbance = scenario.disturbance
     if disturbance.kind != "none" and disturbance.onset_s >= scenario.duration_s:
         return ("disturbance.onset_s",

@@ -17,12 +17,13 @@ from labd.sweep._runner import (
     plan_chunks,
     run_sweep,
 )
-from labd.sweep._spec import SweepSpec, SweptKey, Variant, apply_overrides, parse_set
+from labd.sweep._spec import MAX_VARIANTS, SweepSpec, SweptKey, Variant, apply_overrides, parse_set
 from labd.sweep._work import Engine, paper_verdict, run_chunk
 
 __all__ = [
     "DIVERGENCE_BOUND_RAD",
     "FINISHED",
+    "MAX_VARIANTS",
     "BatchOutcome",
     "Engine",
     "Progress",

@@ -26,6 +26,8 @@ from labd.core import ConfigError, ScenarioError
 from labd.scenarios import Scenario, load_scenario, validate_scenario
 
 Value = bool | int | float | str
+#: The most variants one sweep may run: about a day on two cores at the default solver's pace.
+MAX_VARIANTS = 100_000
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,9 @@ def parse_set(text: str) -> SweptKey:
         count = ends[2]
         if not isinstance(count, int) or count < 1:
             raise ConfigError("--set", key, f"{rest!r}: COUNT must be a whole number >= 1")
+        if count > MAX_VARIANTS:
+            raise ConfigError("--set", key, f"{rest!r}: COUNT {count} is more than the "
+                              f"{MAX_VARIANTS} variants a sweep may run")
         integral = all(isinstance(x, int) for x in ends[:2]) and (
             count == 1 or (high - low) % (count - 1) == 0)
         points = np.linspace(low, high, count)
@@ -131,6 +136,14 @@ class SweepSpec:
                               "LO:HI draws at random: add --random N, or give LO:HI:COUNT")
         if random is not None and random < 1:
             raise ConfigError("--random", "", "needs at least one variant")
+        if random is not None and random > MAX_VARIANTS:
+            raise ConfigError("--random", "", f"{random} variants is more than the "
+                              f"{MAX_VARIANTS} a sweep may run")
+        if seed < 0:
+            raise ConfigError("--seed", "", f"{seed}: a seed is a whole number >= 0")
+        if random is None and (count := math.prod(len(k.values) for k in keys)) > MAX_VARIANTS:
+            raise ConfigError("--set", "", f"the grid would make {count} variants, more than "
+                              f"the {MAX_VARIANTS} a sweep may run: fewer values, or --random N")
         load_scenario(self.base)  # the base itself must be valid
         self.text = self.base.read_bytes()
         self.raw: dict[str, Any] = tomllib.loads(self.text.decode())
