@@ -16,6 +16,8 @@ import math
 import statistics
 import time
 
+from _results import Result
+
 from labd.emulators import AuroraEmulator, AuroraEmulatorConfig, sensor_pose_from_bending
 from labd.hardware import AuroraDriver, AuroraSettings, DriverState, open_transport
 from labd.hardware.aurora import encode_command
@@ -57,6 +59,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
+    record = Result("aurora_startup")
     names = ["at 9600 (clean stop)", "at 115200, tracking (killed)", "at 38400 (reset needed)"]
     medians = {}
     for name in names:
@@ -67,6 +70,13 @@ def main() -> None:
     clean = medians[names[0]]
     for name in names[1:]:
         print(f"{name:32s} / clean: {medians[name] / clean:5.2f}")
+    record.write({f"start_{_slug(name)}_median_s": medians[name] for name in names}
+                 | {f"start_{_slug(name)}_to_clean_ratio": medians[name] / clean
+                    for name in names[1:]})
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.split(" (")[0]).strip("_")
 
 
 if __name__ == "__main__":

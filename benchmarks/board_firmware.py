@@ -24,6 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from _results import Result, spread_ms
+
 REPOSITORY = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPOSITORY / "tests" / "support"))
 
@@ -65,12 +67,19 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=40)
     parser.add_argument("--fuzz-seconds", type=float, default=10.0)
     args = parser.parse_args()
+    record = Result("board_firmware")
+    figures: dict[str, float | int] = {"trials": args.trials}
+    series: dict[str, dict[str, list[float]]] = {"watchdog_vent_ms": {}}
     build_host_firmware()
     print(f"watchdog 200 ms, {args.trials} trials each")
     for kind in ("emulator", "firmware"):
         board_side, host_side = asyncio.run(vent_times(kind, args.trials))
         print(f"  {kind:9s} board: {summary(board_side)}")
         print(f"  {kind:9s} host:  {summary(host_side)}")
+        figures |= spread_ms(f"{kind}_board_vent", board_side)
+        figures |= spread_ms(f"{kind}_host_vent", host_side)
+        series["watchdog_vent_ms"][f"{kind} (board's record)"] = [1e3 * v for v in board_side]
+        series["watchdog_vent_ms"][f"{kind} (labd's view)"] = [1e3 * v for v in host_side]
     done = subprocess.run([str(FIRMWARE / "build" / "host" / "fuzz-parser"), "--seconds",
                            str(args.fuzz_seconds)], capture_output=True, text=True, check=False)
     if done.returncode != 0:
@@ -80,6 +89,9 @@ def main() -> None:
     rate = result["frames"] / result["seconds"]
     print(f"fuzzer: {result['frames']} frames in {result['seconds']:.1f} s "
           f"({rate / 1e6:.2f} M frames/s), no failure; {json.dumps(result)}")
+    figures |= {"fuzzer_frames": result["frames"], "fuzzer_seconds": result["seconds"],
+                "fuzzer_frames_per_s": rate}
+    record.write(figures, series=series)
 
 
 if __name__ == "__main__":

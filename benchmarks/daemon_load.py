@@ -29,6 +29,7 @@ from pathlib import Path
 
 import httpx
 import websockets
+from _results import Result
 from _serve import TOKEN, start_serve, wait_ready
 
 
@@ -74,6 +75,7 @@ async def main() -> None:
     parser.add_argument("--cpu-wakeup-latency-us", type=int, default=None,
                         help="passed to labd serve (0: idle CPUs poll; see the README)")
     args = parser.parse_args()
+    record = Result("daemon_load_soak" if args.soak else "daemon_load")
     seconds = args.seconds or (600.0 if args.soak else 60.0)
     clients = args.clients or (20 if args.soak else 10)
     slow_clients = args.slow_clients if args.slow_clients is not None else (1 if args.soak else 0)
@@ -174,6 +176,25 @@ async def main() -> None:
         f"t {e['t']:.1f} s: {e['detail']['missed_ticks']} missed ({e['detail']['late_ms']} ms late)"
         for e in overrun_events) or "none"))
     print(json.dumps({"realtime": status["realtime"], "faults": status["faults"]}))
+    figures: dict[str, float | int | str] = {
+        "profile": profile, "clients": clients, "slow_clients": slow_clients,
+        "running_s": elapsed, "ticks": ticks, "tick_rate_hz": ticks / elapsed,
+        "overruns": timing["overruns"], "control_process_cpu_pct": 100 * control_cpu,
+        "recorded_rows": len(ticks_recorded), "tick_sequence_gaps": gaps,
+        "changes": changes, "changes_recorded_as_events": change_events,
+        "estop_round_trip_median_ms": statistics.median(round_trips),
+        "estop_round_trip_max_ms": round_trips[-1],
+        "faults": len(status["faults"]),
+    }
+    for key in ("period_error_ms", "compute_ms", "latency_ms", "plant_step_ms"):
+        if key in timing:
+            stem = key.removesuffix("_ms")
+            figures |= {f"{stem}_{q}_ms": timing[key][q] for q in ("p50", "p99", "max")}
+    if memory:
+        figures |= {"control_rss_last_mib": memory[-1][1], "api_rss_last_mib": memory[-1][2]}
+    record.write(figures, series={"resident_memory_mib": {
+        "t_s": [t for t, _, _ in memory], "control": [c for _, c, _ in memory],
+        "api": [a for _, _, a in memory]}})
 
 
 if __name__ == "__main__":

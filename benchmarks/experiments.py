@@ -12,6 +12,8 @@ import argparse
 import statistics
 import time
 
+from _results import Result
+
 from labd.experiments import experiments_dir, load_experiment, run_experiment
 
 DEFAULT = ["fig10_compact_alpha20", "fig10_pid_ki10", "fig10_pid_ki20",
@@ -23,6 +25,8 @@ def main() -> None:
     parser.add_argument("names", nargs="*", default=DEFAULT)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    record = Result("experiments")
+    figures: dict[str, float] = {}
     run_experiment(load_experiment(experiments_dir() / f"{args.names[0]}.toml"))  # warm
     for name in args.names:
         experiment = load_experiment(experiments_dir() / f"{name}.toml")
@@ -38,6 +42,11 @@ def main() -> None:
         ticks = simulated / 0.025
         print(f"{name}: {simulated:g} s simulated in {wall:.3f} s (median of {args.repeats}): "
               f"{simulated / wall:.0f}x real time, {1e3 * wall / ticks:.3f} ms a tick")
+        figures[f"{name}_simulated_s"] = simulated
+        figures[f"{name}_wall_median_s"] = wall
+        figures[f"{name}_faster_than_real_time_ratio"] = simulated / wall
+        figures[f"{name}_tick_ms"] = 1e3 * wall / ticks
+    record.write(figures)
 
 
 if __name__ == "__main__":

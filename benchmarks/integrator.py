@@ -12,7 +12,7 @@ Side by side in one run, on the same closed-loop equations (plant (2) with the P
   and a fresh process with an empty cache (compiles: what a fresh clone pays once).
 
 Reports medians over the repeats and the ratio labd / lsoda. Then, with ``--sliding``
-alone or after the above, the README's PID sliding along its input limit (issue 12: 0.4 s,
+alone or after the above, the PID sliding along its input limit (0.4 s,
 0 <= u <= 0.6) by scipy's Radau and RK23 on the Python law, in modes with located
 switches, against the default solver: median wall time, right-hand sides and RMS distance.
 """
@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 from _lsoda import pid_theta_lsoda
+from _results import Result
 
 from labd.control import OutputLimits, PIDController
 from labd.core import Reference
@@ -71,8 +72,8 @@ def cold(path: str, cache_dir: str | None) -> dict[str, float]:
     return result
 
 
-def sliding(repeat: int) -> None:
-    """The README's sliding PID (tests/scenarios/test_solver_property.py's case)."""
+def sliding(repeat: int) -> dict[str, float | int | str]:
+    """The sliding PID of the solver's docs (tests/scenarios/test_solver_property.py's case)."""
     chain = Chain.paper(2, length=0.1, mass=1.5, stiffness=5.0, damping=0.01)
     disturbance = Disturbance("tip_moment", -0.198, onset_s=0.05)
     reference = Reference(theta_d=1.05)
@@ -93,14 +94,21 @@ def sliding(repeat: int) -> None:
             wall, evaluations, theta, status = run(solver)
             times.append(wall)
             results[solver] = (evaluations, theta, status)
-    print(f"sliding PID (README, issue 12): {duration:g} s simulated, whole simulate() call")
+    print(f"sliding PID: {duration:g} s simulated, whole simulate() call")
     default_theta = results["rodas3"][1]
+    figures: dict[str, float | int | str] = {}
     for solver, times in walls.items():
         evaluations, theta, status = results[solver]
         distance = float(np.sqrt(np.mean((theta - default_theta) ** 2)))
         print(f"{solver:6} median {statistics.median(times):8.4f} s over {repeat} runs, "
               f"{evaluations} right-hand sides, status {status}, "
               f"RMS theta - rodas3 {distance:.2g} rad")
+        figures[f"sliding_{solver}_median_s"] = statistics.median(times)
+        figures[f"sliding_{solver}_rhs_evaluations"] = evaluations
+        figures[f"sliding_{solver}_status"] = status
+        if solver != "rodas3":
+            figures[f"sliding_{solver}_rms_from_rodas3_rad"] = distance
+    return figures
 
 
 def main() -> None:
@@ -113,8 +121,9 @@ def main() -> None:
                         help="only the sliding PID (scipy's solvers in modes)")
     args = parser.parse_args()
     if args.sliding:
-        sliding(args.repeat)
+        Result("integrator_sliding").write(sliding(args.repeat))
         return
+    record = Result("integrator")
     path = str(paper_scenarios_dir() / f"{args.scenario}.toml")
     scenario = load_scenario(path)
     run_scenario(scenario)  # load the compiled solver once before timing it warm
@@ -139,12 +148,29 @@ def main() -> None:
     cached = cold(path, None)
     print(f"labd cold, cache present: load {cached['load_s']:.3f} s, "
           f"solve {cached['wall_s']:.4f} s, whole process {cached['process_s']:.2f} s")
+    figures: dict[str, float | int | str] = {
+        "scenario": args.scenario,
+        "simulated_s": scenario.duration_s,
+        "repeats": args.repeat,
+        "lsoda_median_s": statistics.median(lsoda),
+        "radau_s": radau.summary["solver_wall_s"],
+        "labd_median_s": statistics.median(labd),
+        "labd_rhs_evaluations": result.summary["rhs_evaluations"],
+        "labd_to_lsoda_ratio": statistics.median(labd) / statistics.median(lsoda),
+        "overshoot_lsoda_pct": lsoda_overshoot,
+        "overshoot_labd_pct": result.summary["overshoot_pct"],
+        "cold_cached_load_s": cached["load_s"],
+        "cold_cached_process_s": cached["process_s"],
+    }
     if not args.no_compile:
         with tempfile.TemporaryDirectory() as empty:
             fresh = cold(path, empty)
         print(f"labd cold, empty cache: compile {fresh['load_s']:.1f} s, "
               f"solve {fresh['wall_s']:.4f} s, whole process {fresh['process_s']:.1f} s")
-    sliding(args.repeat)
+        figures["cold_empty_cache_compile_s"] = fresh["load_s"]
+        figures["cold_empty_cache_process_s"] = fresh["process_s"]
+    figures.update(sliding(args.repeat))
+    record.write(figures, series={"wall_s": {"lsoda": lsoda, "labd": labd}})
 
 
 if __name__ == "__main__":

@@ -14,11 +14,14 @@ import argparse
 import os
 import time
 
+from _results import Result
+
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=600.0)
     args = parser.parse_args()
+    record = Result("noise_floor")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
         policy = "SCHED_FIFO 40"
@@ -42,6 +45,10 @@ def main() -> None:
     print(f"{policy}, {args.seconds:.0f} s: gaps over 3 ms {len(gaps)}, over 10 ms "
           f"{sum(g > 10 for g in gaps)}, over 25 ms {sum(g > 25 for g in gaps)}; largest "
           + (", ".join(f"{g:.1f}" for g in largest) or "-") + " ms")
+    record.write({"seconds": args.seconds, "policy": policy, "gaps_over_3_ms": len(gaps),
+                  "gaps_over_10_ms": sum(g > 10 for g in gaps),
+                  "gaps_over_25_ms": sum(g > 25 for g in gaps),
+                  "largest_gap_ms": max(gaps, default=0.0)})
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Issue 10's hostile loads against a real `labd serve`: missed ticks and e-stop latency.
+"""Hostile loads against a real `labd serve`: missed ticks and e-stop latency.
 
 Run by hand (loopback only; every load is bounded in count and time):
   .venv/bin/python benchmarks/overload.py [--seconds 15] [--profile sim|emulated]
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import httpx
 import websockets
+from _results import Result
 from _serve import TOKEN, free_port, wait_ready
 
 HEADERS = {"Authorization": f"Bearer {TOKEN}"}
@@ -279,6 +280,7 @@ async def main() -> None:
         probe(args.probe[0], args.probe[1], float(args.probe[2]))
         return
     loads = args.loads.split(",")
+    record = Result("overload")
     _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 8192), hard))
     print(f"noise floor, {args.seconds:g} s:\n{noise_floor(args.seconds)}\n")
@@ -335,6 +337,16 @@ async def main() -> None:
         print(f"| {name} | {missed} | "
               + " | ".join(summary(result[key], " / ") for key, _ in PATHS + TO_VENT) + " |")
     print(json.dumps({"realtime": final["realtime"], "timing": final["timing"]}))
+    figures: dict[str, float | int] = {"seconds_per_load": args.seconds}
+    for name, missed, result, _ in rows:
+        figures[f"{name}_missed_ticks"] = missed
+        for key, _ in PATHS + TO_VENT:
+            if result[key]:
+                stem = f"{name}_{key.removesuffix('_ms')}"
+                figures[f"{stem}_median_ms"] = statistics.median(result[key])
+                figures[f"{stem}_p99_ms"] = percentile(result[key], 99)
+                figures[f"{stem}_max_ms"] = max(result[key])
+    record.write(figures)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import os
 import time
 
 import numpy as np
+from _results import Result, spread_ms
 
 from labd.model import Chain, planar_moment
 from labd.plant import Plant
@@ -64,6 +65,7 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=2000)
     parser.add_argument("--paced-ticks", type=int, default=800)
     args = parser.parse_args()
+    record = Result("sim_tick")
     profile = load_profile("sim")
     p = profile.plant
     chain = Chain.paper(p.joints, length=p.length_m, mass=p.mass_kg,
@@ -74,6 +76,7 @@ def main() -> None:
     noise = profile.emulator.tracker_noise_deg_rms
     rig = SimRig(chain, moment_per_bar_n_m=c, regulator_lag_s=lag, noise_deg_rms=noise, seed=1)
     costs = run(rig, args.ticks, period, paced=False)
+    figures = spread_ms("advance_back_to_back", costs)
     print(f"SimRig.advance back to back, {args.ticks} ticks: {percentiles(costs)}; "
           f"final theta {rig.plant.theta:.4f} rad, "
           f"{rig.plant.rhs_evaluations / args.ticks:.1f} right-hand sides a tick")
@@ -92,6 +95,8 @@ def main() -> None:
           f"{percentiles(costs)}")
     print(f"the same, rehearsed 2 ms before each deadline (SimRig.rehearse): "
           f"{percentiles(rehearsed)}")
+    figures |= spread_ms("advance_paced", costs) | spread_ms("advance_paced_rehearsed", rehearsed)
+    figures["paced_under_sched_fifo"] = fifo
     old = Plant(chain, max_step_s=2.5e-3)
     pressures, costs = np.zeros(3), []
     for k in range(min(args.ticks, 500)):
@@ -104,6 +109,8 @@ def main() -> None:
         costs.append(time.perf_counter() - started)
     print(f"previous ROS2 stepping, {len(costs)} ticks back to back: {percentiles(costs)}; "
           f"theta {old.theta:.4f} rad")
+    figures |= spread_ms("ros2_stepping_back_to_back", costs)
+    record.write(figures)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import time
 
 import httpx
 import websockets
+from _results import Result
 from _serve import start_serve, wait_ready
 
 
@@ -26,6 +27,9 @@ async def main() -> None:
     parser.add_argument("--reads-per-s", type=float, default=2.0)
     parser.add_argument("--every", type=int, default=1)
     args = parser.parse_args()
+    record = Result("slow_client")
+    ages: list[float] = []
+    times: list[float] = []
     proc, base, _ = start_serve()
     try:
         async with httpx.AsyncClient(base_url=base, timeout=10) as http:
@@ -40,10 +44,16 @@ async def main() -> None:
                         now = (await http.get("/api/status")).json()["timing"]["ticks"]
                         print(f"{elapsed:6.1f} s: received tick {tick}, daemon at tick {now}: "
                               f"{(now - tick) / 40:.1f} s old", flush=True)
+                        times.append(elapsed)
+                        ages.append((now - tick) / 40)
                     await asyncio.sleep(1.0 / args.reads_per_s)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=15)
+    record.write({"seconds": args.seconds, "reads_per_s": args.reads_per_s,
+                  "every": args.every, "last_tick_age_s": ages[-1] if ages else None,
+                  "largest_tick_age_s": max(ages, default=None)},
+                 series={"tick_age_s": {"t_s": times, "age_s": ages}})
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from _lsoda import pid_theta_lsoda
+from _results import Result
 
 from labd.scenarios import Scenario, paper_scenarios_dir, run_scenario, simulate
 from labd.sweep import SweepSpec, integrate_pid_batch, parse_set, run_sweep
@@ -45,6 +46,8 @@ def main() -> None:
     parser.add_argument("--dask", action="store_true", help="also on a 2-process LocalCluster")
     parser.add_argument("--accuracy", type=int, default=3, help="variants checked against Radau")
     args = parser.parse_args()
+    record = Result("sweep")
+    figures: dict[str, float | int] = {"variants": args.variants, "lsoda_runs": args.lsoda}
     spec = SweepSpec(BASE, [parse_set("controller.Ki=5:20"), parse_set("controller.Kv=0.1:0.4")],
                      random=args.variants, seed=1)
     started = time.perf_counter()
@@ -83,6 +86,8 @@ def main() -> None:
     print(f"LSODA sequential: {runs} runs, median {statistics.median(walls) * 1e3:.1f} ms per run,"
           f" {lsoda_total:.1f} s for {args.variants}"
           + ("" if runs == args.variants else f" (scaled from {runs})"))
+    figures |= {"validation_s": validation, "lsoda_median_per_run_ms":
+                statistics.median(walls) * 1e3, "lsoda_total_s": lsoda_total}
     first = variants[0].scenario
     print(f"  {first.solver} (labd simulate's solver) for comparison: "
           f"{run_scenario(first).summary['solver_wall_s']:.3f} s per run")
@@ -97,6 +102,9 @@ def main() -> None:
         print(f"labd sweep, {workers} local worker(s): {wall:.2f} s for {report.total} "
               f"({ok} ok), {report.total / wall:.0f} variants/s, ratio to LSODA "
               f"{wall / lsoda_total:.4f}")
+        figures |= {f"sweep_{workers}_workers_s": wall,
+                    f"sweep_{workers}_workers_variants_per_s": report.total / wall,
+                    f"sweep_{workers}_workers_to_lsoda_ratio": wall / lsoda_total}
     if args.dask:
         from distributed import LocalCluster
 
@@ -108,6 +116,10 @@ def main() -> None:
             wall = time.perf_counter() - begun
         print(f"labd sweep on a 2-worker Dask LocalCluster: {wall:.2f} s, "
               f"{report.total / wall:.0f} variants/s, ratio to LSODA {wall / lsoda_total:.4f}")
+        figures |= {"sweep_dask_2_workers_s": wall,
+                    "sweep_dask_2_workers_variants_per_s": report.total / wall,
+                    "sweep_dask_2_workers_to_lsoda_ratio": wall / lsoda_total}
+    record.write(figures)
 
 
 if __name__ == "__main__":
