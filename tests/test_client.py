@@ -281,16 +281,28 @@ def test_the_client_imports_nothing_below_labd_core() -> None:
     assert {m for m in modules if m and m.startswith("labd")} <= {"labd.core"}
 
 
-def test_the_readme_client_example_runs(served: Served, lab: LabdClient) -> None:
-    readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("## Scripts: `labd.client`"):]
-    code = section[section.index("```python") + len("```python"):section.index("```\n", 10)]
-    code = code.replace('"http://127.0.0.1:8000"', repr(served.url)).replace('"..."', repr(TOKEN))
+SCRIPTING_GUIDE = ROOT / "docs" / "how-to" / "scripting.md"
+
+
+def guide_example(heading: str, url: str) -> str:
+    """The first Python block after ``heading`` in the scripting guide, pointed at ``url``."""
+    guide = SCRIPTING_GUIDE.read_text()
+    section = guide[guide.index(heading):]
+    start = section.index("```python") + len("```python")
+    return section[start:section.index("```\n", start)].replace('"http://127.0.0.1:8000"',
+                                                                 repr(url))
+
+
+def test_the_scripting_guides_blocking_example_runs(
+    served: Served, lab: LabdClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("LABD_TOKEN", TOKEN)  # as the guide's reader has it
+    code = guide_example("## A blocking script", served.url)
     namespace: dict[str, object] = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(code, str(SCRIPTING_GUIDE), "exec"), namespace)
     rows = namespace["rows"]
     assert isinstance(rows, list) and rows
-    assert abs(rows[-1]["theta"] - math.pi / 2) < 0.05
+    assert abs(rows[-1]["theta"] - math.pi / 8) < 0.05
 
 
 # -- issue 16: async client, telemetry, runs that cannot be left recording, open loop --------
@@ -423,14 +435,13 @@ def test_status_arm_disarm_estop_and_runs_on_the_command_line(
     assert code == 1 and "no labd at" in err
 
 
-def test_the_readme_async_example_runs(served: Served, lab: LabdClient) -> None:
-    readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("### The async client"):]
-    start = section.index("```python") + len("```python")
-    code = section[start:section.index("```\n", start)]
-    code = code.replace('"http://127.0.0.1:8000"', repr(served.url)).replace('"..."', repr(TOKEN))
+def test_the_scripting_guides_async_example_runs(
+    served: Served, lab: LabdClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("LABD_TOKEN", TOKEN)
+    code = guide_example("## An async script", served.url)
     namespace: dict[str, object] = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(code, str(SCRIPTING_GUIDE), "exec"), namespace)
     assert lab.state() == "IDLE" and lab.status()["recording"] is None
     newest = lab.runs()[0]
     assert newest["note"] == "async step" and newest["status"] == "stopped"

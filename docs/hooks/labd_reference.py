@@ -216,9 +216,14 @@ def _table_rows(prefix: str, model: dict[str, Any], defs: dict[str, Any],
     required = set(model.get("required", []))
     for field, spec in model.get("properties", {}).items():
         key = f"{prefix}{field}"
-        refs = [s["$ref"] for s in [spec, *spec.get("anyOf", [])] if "$ref" in s]
+        variants = [spec, *spec.get("anyOf", [])]
+        refs = [s["$ref"] for s in variants if "$ref" in s]
+        items = [item["$ref"] for s in variants if s.get("type") == "array"
+                 for item in [s.get("items", {}), *s.get("prefixItems", [])] if "$ref" in item]
         if refs:  # a sub-table: listed with its own heading
             tables.append((key, defs[refs[0].rsplit("/", 1)[-1]]))
+        elif items:  # a list of tables: its entries' keys go by their index, as errors say
+            tables.append((f"{key}.N", defs[items[0].rsplit("/", 1)[-1]]))
         default = ("required" if field in required
                    else f"`{json.dumps(spec['default'])}`" if "default" in spec else "")
         rows.append(f"| `{key}` | {_field_type(spec, defs)} | {_cell(default)} |")
@@ -235,7 +240,12 @@ def model_reference(model: type[Any], title: str, intro: str) -> str:
     while seen < len(tables):
         key, table = tables[seen]
         seen += 1
-        heading = f"`[{key}]`" if key else "Top level"
+        if not key:
+            heading = "Top level"
+        elif key.endswith(".N"):
+            heading = f"`[[{key.removesuffix('.N')}]]`: a list, entry N (from 0)"
+        else:
+            heading = f"`[{key}]`"
         out += [f"## {heading}", ""]
         if table.get("description"):
             out += [table["description"].strip(), ""]
@@ -319,7 +329,7 @@ def _plot(name: str, series: dict[str, dict[str, list[float]]]) -> bytes | None:
             axis.legend()
         else:
             labels = [label for label, values in group.items() if values]
-            axis.boxplot([group[label] for label in labels], vert=False)
+            axis.boxplot([group[label] for label in labels], orientation="horizontal")
             axis.set_yticks(range(1, len(labels) + 1), labels)
             axis.set_xlabel(quantity)
         axis.set_title(quantity)
