@@ -110,7 +110,8 @@ def _reproduce_experiments(args: argparse.Namespace) -> int:
     failed = [r for r in rows if not r.ok]
     known = [r for r in rows if r.known and r.ok]
     print(f"\n{sum(r.agrees and not r.known for r in rows)} of {len(rows)} reported quantities "
-          f"agree with the paper; {len(known)} known disagreement(s), explained in README")
+          f"agree with the paper; {len(known)} known disagreement(s), explained in the docs"
+          " (explanation: the experiments' known disagreements)")
     for row in rows:
         if row.known:
             print(f"{row.experiment}: {row.quantity}: {row.known}"

@@ -11,6 +11,8 @@ Each fenced block of shell, Python or TOML on those pages carries a marker on th
 - ``<!-- docs-test: file NAME -->``: the block is written to NAME in the working folder;
 - ``<!-- docs-test: covered-by tests/PATH.py::TEST -->``: that test runs it (too slow, or it
   needs a container engine); the test must exist;
+- ``<!-- docs-test: elsewhere -->``: each command is run by a running block of the same page,
+  or by CI (``.ci/run``), as the README's first two are;
 - ``<!-- docs-test: manual REASON -->``: needs what no test machine has (the package index,
   root and podman); the programs must exist and take the flags shown.
 
@@ -40,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs" / "tutorials").glob("*.md")),
          *sorted((ROOT / "docs" / "how-to").glob("*.md"))]
 CHECKED_LANGUAGES = {"sh", "bash", "shell", "console", "python", "toml"}
-KINDS = {"run", "serve", "emulated", "file", "covered-by", "manual"}
+KINDS = {"run", "serve", "emulated", "file", "covered-by", "elsewhere", "manual"}
 RUNNING = {"run", "serve", "emulated", "file"}
 _FENCE = re.compile(r"^```(\S*)\s*$")
 _MARKER = re.compile(r"^<!-- docs-test: (?P<kind>[a-z-]+)(?: (?P<argument>.*?))? -->$")
@@ -115,6 +117,8 @@ def test_every_command_block_is_run_or_names_what_runs_it(page: Path) -> None:
                 problems.append(f"{block.where()}: {block.argument} does not exist")
         elif block.kind == "manual":
             problems += _manual_problems(block)
+        elif block.kind == "elsewhere":
+            problems += _elsewhere_problems(block)
         elif block.kind == "file" and not block.argument:
             problems.append(f"{block.where()}: file needs a name")
     assert not problems, "\n".join(problems)
@@ -134,6 +138,17 @@ def _manual_problems(block: Block) -> list[str]:
         source = program.read_text()
         problems += [f"{block.where()}: {words[0]} does not know {flag}"
                      for flag in words[1:] if flag.startswith("--") and flag not in source]
+    return problems
+
+
+def _elsewhere_problems(block: Block) -> list[str]:
+    ran = "".join(b.text for b in checked(block.page) if b.kind in RUNNING)
+    ci = (ROOT / ".ci" / "run").read_text()
+    problems = []
+    for line in block.text.splitlines():
+        command = " ".join(shlex.split(line, comments=True))
+        if command and command not in ran and f"exec {command}" not in ci:
+            problems.append(f"{block.where()}: nothing on the page or in .ci/run runs {command}")
     return problems
 
 
