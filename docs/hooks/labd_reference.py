@@ -357,8 +357,13 @@ def performance_page(results_dir: Path = RESULTS_DIR) -> tuple[str, dict[str, by
                    f"{_cell(_benchmark_summary(result['command']))} | "
                    f"{result['load_before'][0]}, {result['load_after'][0]} |")
     out.append("")
-    if not results:
-        out += ["No result files yet: run a benchmark (`benchmarks/*.py`).", ""]
+    measured = {word for result in results for word in result["command"].split()}
+    unmeasured = sorted(p.name for p in (REPOSITORY / "benchmarks").glob("[!_]*.py")
+                        if f"benchmarks/{p.name}" not in measured
+                        and "Result(" in p.read_text())
+    if unmeasured:
+        out += ["Benchmarks with no result file yet (run by hand, they write one): "
+                + ", ".join(f"`benchmarks/{name}`" for name in unmeasured) + ".", ""]
     plots: dict[str, bytes] = {}
     for result in results:
         name = result["benchmark"]

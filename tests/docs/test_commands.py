@@ -184,6 +184,7 @@ class PageSession:
     def __init__(self, page: Path, workdir: Path) -> None:
         self.page = page
         self.workdir = workdir
+        workdir.mkdir(exist_ok=True)
         for entry in ROOT.iterdir():
             if entry.name not in _NOT_LINKED:
                 (workdir / entry.name).symlink_to(entry)
@@ -202,8 +203,17 @@ class PageSession:
         env_file = self.workdir / ".env-after"
         script = (f"set -euo pipefail\n{self.text(block) if text is None else text}\n"
                   f"env -0 > {shlex.quote(str(env_file))}\n")
-        done = subprocess.run(["bash", "-c", script], cwd=self.workdir, env=self.env,
-                              capture_output=True, text=True, timeout=600, check=False)
+        with subprocess.Popen(["bash", "-c", script], cwd=self.workdir, env=self.env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True) as process:
+            try:
+                stdout, stderr = process.communicate(timeout=600)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)  # with whatever the block started
+                stdout, stderr = process.communicate()
+                raise AssertionError(f"{block.where()} still running after 600 s:\n"
+                                     f"{stdout[-3000:]}\n{stderr[-3000:]}") from None
+        done = subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
         with self.log.open("a") as log:
             log.write(f"$ {block.where()}\n{done.stdout}{done.stderr}\n")
         assert done.returncode == 0, (
@@ -218,10 +228,10 @@ class PageSession:
             self.run(block, "\n".join(exports))
         port = free_port()
         argv = [*shlex.split(command), "--port", str(port), "--no-viz", "--no-realtime"]
-        log = (self.workdir / "serve.log").open("w")
-        process = subprocess.Popen(argv, cwd=self.workdir, env=self.env, stdout=log,
-                                   stderr=subprocess.STDOUT, text=True,
-                                   start_new_session=True)
+        with (self.workdir / "serve.log").open("w") as log:  # the child keeps its own copy
+            process = subprocess.Popen(argv, cwd=self.workdir, env=self.env, stdout=log,
+                                       stderr=subprocess.STDOUT, text=True,
+                                       start_new_session=True)
         self.processes.append(process)
         url = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 120
@@ -287,7 +297,7 @@ def test_the_pages_commands_work_in_order(session: PageSession) -> None:
             and shutil.which("arm-none-eabi-gcc") is None):
         pytest.skip("the LPC1768 build needs gcc-arm-none-eabi (./scripts/test installs it)")
     for block in page_blocks:
-        if block.kind in ("covered-by", "manual"):
+        if block.kind not in RUNNING:
             continue
         if block.kind == "file":
             (session.workdir / block.argument).write_text(block.text)
@@ -300,3 +310,15 @@ def test_the_pages_commands_work_in_order(session: PageSession) -> None:
             assert block.language != "python", f"{block.where()}: run a script file instead"
             session.run(block)
 
+
+
+def test_a_command_that_fails_fails_its_page(tmp_path: Path) -> None:
+    page = tmp_path / "page.md"
+    page.write_text("<!-- docs-test: run -->\n```sh\nexport GREETING=hello\n```\n\n"
+                    "<!-- docs-test: run -->\n```sh\ntest \"$GREETING\" = hello\nexit 3\n```\n")
+    reader = PageSession(page, tmp_path / "work")
+    first, second = checked(page)
+    reader.run(first)
+    assert reader.env["GREETING"] == "hello"  # exports carry over to the next block
+    with pytest.raises(AssertionError, match="exited 3"):
+        reader.run(second)
