@@ -137,3 +137,21 @@ def test_links_to_repository_files_shown_as_pages_lead_to_those_pages() -> None:
     assert "](../board-protocol.md)" in firmware and "../docs/" not in firmware
     left = "[a file](../labd/cli/__init__.md)"
     assert hooks.rehome_links(left, original, "board-protocol.md") == left
+
+
+_HISTORY = re.compile(
+    r"\bissues? #?\d+|\(#\d+\)|\b20\d\d-\d\d-\d\d|\b\d{1,2}:\d\d (?:UTC|utc)\b|"
+    r"\b(?:January|February|March|April|May|June|July|August|September|October|November|"
+    r"December) \d{1,2}\b|\b\d{1,2} (?:January|February|March|April|May|June|July|August|"
+    r"September|October|November|December)\b")
+
+
+def test_user_facing_text_names_no_issue_numbers_and_no_dates() -> None:
+    pages = {str(p.relative_to(ROOT)): p.read_text()
+             for p in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]}
+    pages |= {f"generated {uri}": text for uri, text in hooks.generated_pages().items()
+              if isinstance(text, str)}
+    found = [f"{name}: {match[0]!r}" for name, text in pages.items()
+             for match in _HISTORY.finditer(text)]
+    assert not found, found
+    assert _HISTORY.search("as issue 12 found") and _HISTORY.search("on 16 December")
