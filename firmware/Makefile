@@ -42,15 +42,17 @@ LPC := $(BUILD)/lpc1768
 lpc1768: $(LPC)/labd-board.elf $(LPC)/labd-board.bin
 	@$(ARM_SIZE) $(LPC)/labd-board.elf | tee $(LPC)/size.txt
 
-$(LPC)/labd-board.elf: $(LPC_SRC) $(LPC_HDR) lpc1768/lpc1768.ld
+# The boot ROM runs user code only if vector 7 makes the first eight words sum to 0: it is
+# written into the .elf (linked to a temporary name first, so a failed patch leaves no .elf).
+$(LPC)/labd-board.elf: $(LPC_SRC) $(LPC_HDR) lpc1768/lpc1768.ld $(BUILD)/tools/lpc-checksum
 	@mkdir -p $(@D)
 	$(ARM_CC) $(ARM_FLAGS) -T lpc1768/lpc1768.ld -nostartfiles --specs=nano.specs \
-		--specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(LPC)/labd-board.map -o $@ $(LPC_SRC)
+		--specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(LPC)/labd-board.map -o $@.tmp $(LPC_SRC)
+	$(BUILD)/tools/lpc-checksum $@.tmp
+	mv $@.tmp $@
 
-# The boot ROM runs user code only if vector 7 makes the first eight words sum to 0.
-$(LPC)/labd-board.bin: $(LPC)/labd-board.elf $(BUILD)/tools/lpc-checksum
+$(LPC)/labd-board.bin: $(LPC)/labd-board.elf
 	$(ARM_OBJCOPY) -O binary $< $@
-	$(BUILD)/tools/lpc-checksum $@
 
 $(BUILD)/tools/lpc-checksum: lpc1768/checksum.c
 	@mkdir -p $(@D)

@@ -205,17 +205,6 @@ static size_t host_payload_size(uint8_t type)
     }
 }
 
-static size_t board_payload_size(uint8_t type)
-{
-    switch (type) {
-    case MSG_ACK: return 17;
-    case MSG_NAK: return 6;
-    case MSG_STATUS: return 26;
-    case MSG_FAULT: return 7;
-    default: return SIZE_MAX;
-    }
-}
-
 static void execute(struct board *b, uint8_t type, uint16_t seq, const uint8_t *payload,
                     uint64_t now_us)
 {
@@ -303,13 +292,9 @@ static void handle_packet(struct board *b, const uint8_t *packet, size_t len, ui
     b->frames++;
     size_t expected = host_payload_size(type);
     if (expected == SIZE_MAX) {
-        size_t theirs = board_payload_size(type);
-        if (theirs == SIZE_MAX)
-            send_nak(b, seq, NAK_UNKNOWN_TYPE);
-        else if (theirs != payload)
-            send_nak(b, seq, NAK_BAD_LENGTH);
-        else
-            count_bad(b); /* a board message sent to the board: our own bytes echoed */
+        /* Board-side types (ACK, NAK, STATUS, FAULT) are not commands either: a valid frame
+           has a trustworthy seq, so it is answered, whatever its length. */
+        send_nak(b, seq, NAK_UNKNOWN_TYPE);
         return;
     }
     if (payload != expected) {

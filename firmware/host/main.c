@@ -273,6 +273,9 @@ int main(int argc, char **argv)
             return 2;
         }
     }
+    /* Every event line leaves at its newline even when stdout is a pipe (a harness must see
+       a vent when it happens); the explicit flushes stay for the partial-line writers. */
+    setvbuf(stdout, NULL, _IOLBF, 0);
     signal(SIGPIPE, SIG_IGN);
     struct sigaction sa = {.sa_handler = on_signal};
     sigaction(SIGTERM, &sa, NULL);

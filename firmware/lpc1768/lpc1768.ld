@@ -13,9 +13,24 @@ _min_stack = 2K;
 
 SECTIONS
 {
-    .text :
+    .vectors :
     {
         KEEP(*(.vectors))
+        FILL(0xFFFFFFFF); /* erased flash up to the CRP word */
+        . = 0x2FC;
+    } > FLASH
+
+    /* The boot ROM reads the code-read-protection word at 0x2FC: CRP1-3 (0x12345678,
+       0x87654321, 0x43218765) lock out SWD and ISP, NO_ISP (0x4E697370) the ISP loader.
+       This section holds it at 0xFFFFFFFF (no protection) so that nothing else can ever be
+       placed there. */
+    .crp 0x2FC :
+    {
+        LONG(0xFFFFFFFF)
+    } > FLASH
+
+    .text :
+    {
         *(.text*)
         *(.rodata*)
         . = ALIGN(4);
@@ -44,4 +59,5 @@ SECTIONS
     } > RAM
 
     ASSERT(_bss_end + _min_stack <= _stack_top, "no room left for the stack")
+    ASSERT(ADDR(.crp) == 0x2FC && SIZEOF(.crp) == 4, "the CRP word is not at 0x2FC")
 }

@@ -4,8 +4,9 @@
    Contexts: the main loop moves received bytes into the core with interrupts off (a frame
    takes tens of microseconds); SysTick (1 kHz) runs the core's watchdog, so a main loop
    stuck anywhere still vents on time; UART0's interrupt only moves bytes between the FIFOs
-   and two ring buffers. The hardware watchdog (WDT, 0.5 s) is fed by the main loop only: a
-   main loop that hangs is reset, and the board boots TRIPPED with POWER_ON | INTERNAL. */
+   and two ring buffers. The hardware watchdog (WDT, 0.5 s) is fed by the main loop only, and
+   only when SysTick has ticked since the last feed: a main loop that hangs, or a tick that
+   stopped, is reset, and the board boots TRIPPED with POWER_ON | INTERNAL. */
 #include <stdbool.h>
 #include <stdint.h>
 
@@ -15,6 +16,9 @@
 
 #define CCLK_HZ 96000000u
 #define HW_WATCHDOG_US 500000u /* WDCLK = IRC 4 MHz / 4 = 1 MHz: one count per microsecond */
+/* A conversion takes 65 ADC clocks (5.4 us at 12 MHz); a round of three, 16 us: this bounds
+   the wait for a fresh sample well above that at any clock, and below a millisecond. */
+#define ADC_SPIN_LIMIT 2000u
 
 static inline void irq_off(void) { __asm volatile("cpsid i" ::: "memory"); }
 static inline void irq_on(void) { __asm volatile("cpsie i" ::: "memory"); }
@@ -92,9 +96,23 @@ static void uart0_init(void)
     U0DLM = 0;
     U0FDR = 0x10; /* MULVAL 1, DIVADDVAL 0: fractional divider off */
     U0LCR = 0x03;
-    U0FCR = 0x07 | (2u << 6); /* FIFOs on and cleared, RX trigger at 8 bytes */
+    /* FIFOs on and cleared, RX trigger at 1 byte: a short frame (a 9-byte SET_VOLTAGES)
+       interrupts at once instead of after the 4-character time-out, so it feeds the
+       protocol watchdog when it arrives. */
+    U0FCR = 0x07;
     U0IER = IER_RBR;
     NVIC_ISER0 = 1u << IRQ_UART0;
+}
+
+/* With the TX FIFO empty (LSR THRE): move up to its 16 bytes from the ring into it, and
+   ask for the THRE interrupt only while the ring still holds bytes. */
+static void uart0_fill_tx(void)
+{
+    for (int n = 0; n < 16 && tx_tail != tx_head; n++) {
+        U0THR = tx_ring[tx_tail];
+        tx_tail = (tx_tail + 1u) & (TX_SIZE - 1u);
+    }
+    U0IER = tx_tail != tx_head ? IER_RBR | IER_THRE : IER_RBR;
 }
 
 void uart0_handler(void)
@@ -107,14 +125,8 @@ void uart0_handler(void)
             rx_head = next;
         }
     }
-    if (U0LSR & LSR_THRE) {
-        for (int n = 0; n < 16 && tx_tail != tx_head; n++) { /* the TX FIFO holds 16 */
-            U0THR = tx_ring[tx_tail];
-            tx_tail = (tx_tail + 1u) & (TX_SIZE - 1u);
-        }
-        if (tx_tail == tx_head)
-            U0IER = IER_RBR;
-    }
+    if (U0LSR & LSR_THRE)
+        uart0_fill_tx();
 }
 
 /* -- the core's hardware ----------------------------------------------------------------- */
@@ -136,7 +148,12 @@ static void hal_send(void *ctx, const uint8_t *bytes, size_t len)
         tx_ring[tx_head] = bytes[i];
         tx_head = (tx_head + 1u) & (TX_SIZE - 1u);
     }
-    U0IER = IER_RBR | IER_THRE; /* THRE fires at once when the transmitter is idle */
+    /* An idle transmitter is started here: the THRE interrupt comes when the FIFO
+       becomes empty, and enabling it while the FIFO already is empty need not raise it. */
+    if (U0LSR & LSR_THRE)
+        uart0_fill_tx();
+    else
+        U0IER = IER_RBR | IER_THRE;
 }
 
 /* -- the regulators' pressure monitors: AD0.0-AD0.2 = P0.23-P0.25 = mbed p15-p17 --------- */
@@ -151,11 +168,35 @@ static void adc_init(void)
     AD0CR = 0x07u | (1u << 8) | ADCR_BURST | ADCR_PDN;
 }
 
+/* The next conversion of channel i: reading AD0DR clears its DONE bit, so a read with DONE
+   set is a sample not seen before. Bounded: a stopped ADC gives its last result. */
+static uint32_t adc_fresh_sample(uint32_t i)
+{
+    uint32_t data = AD0DR(i);
+    for (uint32_t spin = 0; spin < ADC_SPIN_LIMIT && !(data & ADDR_DONE); spin++)
+        data = AD0DR(i);
+    return (data >> 4) & 0xFFFu;
+}
+
+static uint32_t median3(uint32_t a, uint32_t b, uint32_t c)
+{
+    uint32_t lo = a < b ? a : b, hi = a < b ? b : a;
+    return c < lo ? lo : (c > hi ? hi : c);
+}
+
+/* This ADC spikes now and then: each monitor is the median of three fresh conversions
+   (three burst rounds, about 50 us at the 12 MHz ADC clock). */
 static void hal_read_monitors(void *ctx, uint16_t mv[BOARD_CHANNELS])
 {
     (void)ctx;
+    for (uint32_t i = 0; i < BOARD_CHANNELS; i++)
+        (void)AD0DR(i); /* drop what is there: it may be older than the last report */
+    uint32_t samples[3][BOARD_CHANNELS];
+    for (uint32_t k = 0; k < 3; k++)
+        for (uint32_t i = 0; i < BOARD_CHANNELS; i++)
+            samples[k][i] = adc_fresh_sample(i);
     for (uint32_t i = 0; i < BOARD_CHANNELS; i++) {
-        uint32_t result = (AD0DR(i) >> 4) & 0xFFFu; /* the newest sample of channel i */
+        uint32_t result = median3(samples[0][i], samples[1][i], samples[2][i]);
         mv[i] = (uint16_t)((result * BOARD_FULL_SCALE_MV + 2047u) / 4095u);
     }
 }
@@ -166,8 +207,11 @@ static struct board board;
 
 /* -- 1 kHz tick: the protocol watchdog (docs/board-protocol.md section 6) ---------------- */
 
+static volatile uint32_t ticks; /* SysTick interrupts since boot */
+
 void systick_handler(void)
 {
+    ticks++;
     board_watchdog(&board, now_us()); /* vents at most 1 ms after its deadline */
 }
 
@@ -223,8 +267,15 @@ int main(void)
     irq_on();
     systick_init();
     hw_watchdog_init();
+    uint32_t fed_at_tick = ticks;
     for (;;) {
-        hw_watchdog_feed();
+        /* Fed only while the tick runs: with SysTick stopped the protocol watchdog is dead,
+           and the WDT must then reset the chip. */
+        uint32_t now_tick = ticks;
+        if (now_tick != fed_at_tick) {
+            fed_at_tick = now_tick;
+            hw_watchdog_feed();
+        }
         uint8_t chunk[16];
         size_t n = 0;
         while (n < sizeof chunk && rx_tail != rx_head) {

@@ -9,16 +9,17 @@
 
 void outputs_force_zero(void)
 {
-    /* GPIO function, pull-down (PINMODE 11), output low. The DAC pin then reads 0 V too:
-       an idle DAC keeps its last value, so the pin is taken off it. */
-    PINSEL1 &= ~(3u << 20);
+    /* Pull-down first (PINMODE 11): from reset the pins are inputs with their pull-ups on,
+       which lift a regulator's input into its working range. Then output low, then GPIO
+       function: the DAC pin reads 0 V too (an idle DAC keeps its last value). */
     PINMODE1 |= 3u << 20;
-    FIO0CLR = P0_26;
-    FIO0DIR |= P0_26;
-    PINSEL4 &= ~((3u << 8) | (3u << 10));
     PINMODE4 |= (3u << 8) | (3u << 10);
+    FIO0CLR = P0_26;
     FIO2CLR = P2_4 | P2_5;
+    FIO0DIR |= P0_26;
     FIO2DIR |= P2_4 | P2_5;
+    PINSEL1 &= ~(3u << 20);
+    PINSEL4 &= ~((3u << 8) | (3u << 10));
 }
 
 void outputs_init(void)

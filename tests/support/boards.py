@@ -17,6 +17,8 @@ REPOSITORY = Path(__file__).resolve().parents[2]
 FIRMWARE = REPOSITORY / "firmware"
 HOST_BUILD = FIRMWARE / "build" / "host" / "labd-board"
 BOARD_KINDS = ("emulator", "firmware")
+#: The boards that run the C firmware.
+FIRMWARE_KINDS = ("firmware",)
 
 Board = BoardEmulator | FirmwareBoard
 
