@@ -134,7 +134,12 @@ void uart0_handler(void)
 static bool hal_drive(void *ctx, const uint16_t mv[BOARD_CHANNELS])
 {
     (void)ctx;
-    return outputs_set(mv);
+    if (outputs_set(mv))
+        return true;
+    /* An output stage that failed may hold its pin anywhere (a stopped PWM freezes high):
+       take the pins off it, to GPIO low, until the chip is reset. */
+    outputs_force_zero();
+    return false;
 }
 
 /* Called with interrupts off (main loop) or from SysTick. Drops what does not fit. */

@@ -45,6 +45,22 @@ void outputs_init(void)
     PINSEL4 = (PINSEL4 & ~((3u << 8) | (3u << 10))) | (1u << 8) | (1u << 10);
 }
 
+/* The match registers are shadows: what reaches the pins needs the PWM powered, counting
+   (its counter moves between two reads, one count per CPU clock), in PWM mode with both
+   outputs enabled, and the three pins on their output functions. */
+static bool outputs_running(void)
+{
+    uint32_t before = PWM1TC;
+    bool configured = (PCONP & PCONP_PWM1) &&
+                      (PWM1TCR & (PWMTCR_ENABLE | PWMTCR_RESET | PWMTCR_PWM)) ==
+                          (PWMTCR_ENABLE | PWMTCR_PWM) &&
+                      (PWM1PCR & ((1u << 13) | (1u << 14))) == ((1u << 13) | (1u << 14)) &&
+                      PWM1MR0 == PWM_PERIOD_COUNTS &&
+                      (PINSEL4 & ((3u << 8) | (3u << 10))) == ((1u << 8) | (1u << 10)) &&
+                      (PINSEL1 & (3u << 20)) == (2u << 20);
+    return configured && PWM1TC != before;
+}
+
 /* A match at or past MR0 never falls: full scale is continuously high. */
 static uint32_t pwm_match(uint16_t mv)
 {
@@ -61,6 +77,8 @@ bool outputs_set(const uint16_t mv[3])
     PWM1MR6 = pwm1;  /* channel 1 on PWM1.6 (p21) */
     PWM1MR5 = pwm2;  /* channel 2 on PWM1.5 (p22) */
     PWM1LER = (1u << 5) | (1u << 6); /* take effect at the next period */
-    /* Read back: a register that did not take its value is an INTERNAL fault. */
-    return ((DACR >> 6) & 0x3FFu) == dac && PWM1MR6 == pwm1 && PWM1MR5 == pwm2;
+    /* Read back: a register that did not take its value, or an output stage that is not
+       running, is an INTERNAL fault. */
+    return ((DACR >> 6) & 0x3FFu) == dac && PWM1MR6 == pwm1 && PWM1MR5 == pwm2 &&
+           outputs_running();
 }
