@@ -5,13 +5,26 @@ and the model's data-sheet checks. Every board here fails its test on a data-she
 
 from __future__ import annotations
 
+import os
+import select
+import time
 from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 
 import pytest
 from boards import build_lpc1768_firmware
 from lpc1768 import ArmBoard, Lpc1768
 
-from labd.hardware.board import BoardDriver, BoardState, Fault
+from labd.hardware.board import (
+    BoardDriver,
+    BoardState,
+    ClearFaults,
+    Fault,
+    FaultReport,
+    FrameSplitter,
+    SetVoltages,
+    encode,
+)
 
 
 @pytest.fixture
@@ -136,3 +149,48 @@ def test_the_model_flags_uart_divisor_error_adc_clock_power_and_wdt_feed() -> No
     lpc._write_register(0x40000008, 0xAA)
     lpc._write_register(0x40000004, 1000)
     assert "WDT register written between the two feed writes" in lpc.violations
+
+
+async def test_a_short_frame_is_taken_without_waiting_for_the_character_time_out(
+    arm: ArmBoard, driver: BoardDriver
+) -> None:
+    # A SET_VOLTAGES frame is 11 bytes: with the RX FIFO interrupting at 8 its tail waits for
+    # the time-out (about 4 character times) and feeds the watchdog that much late.
+    for _ in range(10):
+        await driver.set_voltages([0.5, 0.5, 0.5])
+    assert arm.chip.character_timeouts == 0
+
+
+def read_frames(fd: int, timeout_s: float) -> list[object]:
+    splitter = FrameSplitter()
+    frames: list[object] = []
+    deadline = time.monotonic() + timeout_s
+    while not frames:
+        readable, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        if not readable:
+            break
+        frames += splitter.feed(os.read(fd, 4096))
+    return frames
+
+
+def test_the_board_reports_its_boot_and_a_watchdog_trip_unasked(tmp_path: Path) -> None:
+    # The transmitter is started by hand: a FAULT report goes out although the host sends
+    # nothing (no received byte wakes the UART interrupt that would otherwise start it).
+    with ArmBoard(build=build_lpc1768_firmware()) as board:
+        fd = os.open(board.port, os.O_RDWR | os.O_NOCTTY)
+        try:
+            frames = read_frames(fd, 2.0)
+            assert frames and isinstance(frames[0], FaultReport), frames
+            assert frames[0].new_faults & Fault.POWER_ON
+            os.write(fd, encode(ClearFaults(1)) + encode(SetVoltages(2, (500, 0, 0))))
+            replies = read_frames(fd, 2.0)
+            assert replies, "no ACK"
+            frames = []
+            while not any(isinstance(f, FaultReport) for f in frames):
+                more = read_frames(fd, 2.0)
+                assert more, "no FAULT report after the watchdog tripped"
+                frames += more
+            report = next(f for f in frames if isinstance(f, FaultReport))
+            assert report.new_faults is Fault.WATCHDOG
+        finally:
+            os.close(fd)

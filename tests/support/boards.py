@@ -9,6 +9,7 @@ it is slower than real time's needs allow for the whole suite, so a chosen set r
 from __future__ import annotations
 
 import functools
+import os
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,10 @@ def build_host_firmware() -> Path:
 
 @functools.cache
 def build_lpc1768_firmware() -> Path:
-    """``make -C firmware lpc1768`` (incremental); returns the build folder."""
+    """``make -C firmware lpc1768`` (incremental); returns the build folder.
+    ``$LABD_LPC1768_BUILD`` names another build folder instead (to try an older binary)."""
+    if os.environ.get("LABD_LPC1768_BUILD"):
+        return Path(os.environ["LABD_LPC1768_BUILD"])
     done = subprocess.run(["make", "-s", "-C", str(FIRMWARE), "lpc1768"], capture_output=True,
                           text=True, check=False)
     assert done.returncode == 0, f"make -C firmware lpc1768 failed:\n{done.stdout}{done.stderr}"

@@ -17,6 +17,7 @@ to 0xFFFFFFF8, which the emulator reports, and the frame is popped here.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import select
 import struct
@@ -30,8 +31,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from unicorn import UC_ARCH_ARM, UC_MODE_MCLASS, UC_MODE_THUMB, UC_PROT_ALL, Uc, UcError
+from unicorn import (
+    UC_ARCH_ARM,
+    UC_HOOK_CODE,
+    UC_MODE_MCLASS,
+    UC_MODE_THUMB,
+    UC_PROT_ALL,
+    Uc,
+    UcError,
+)
 from unicorn import arm_const as r
+from unicorn.unicorn_py3 import unicorn as _binding
 
 from labd.emulators import RegulatorBank
 from labd.emulators._board import DEFAULT_MONITOR_BAR_PER_V, monitor_millivolts
@@ -51,6 +61,24 @@ UART0_IRQ = 5
 CRP_VALUES = {0x12345678, 0x87654321, 0x43218765, 0x4E697370}
 PCONP_RESET = 0x042887DE
 PCONP_BITS = {"TIMER1": 2, "UART0": 3, "PWM1": 6, "ADC": 12}
+
+
+class _Registers:
+    """The CPU's 32-bit registers through the C library directly: the binding's reg_read
+    costs ~15 us a call, which the exception entry and every slice would pay many times."""
+
+    def __init__(self, uc: Uc) -> None:
+        self._handle = uc._uch
+        self._value = ctypes.c_uint32()
+        self._ref = ctypes.byref(self._value)
+
+    def read(self, reg: int) -> int:
+        _binding.uclib.uc_reg_read(self._handle, reg, self._ref)
+        return self._value.value
+
+    def write(self, reg: int, value: int) -> None:
+        self._value.value = value & 0xFFFF_FFFF
+        _binding.uclib.uc_reg_write(self._handle, reg, self._ref)
 
 
 class DatasheetViolation(AssertionError):
@@ -97,10 +125,14 @@ class Lpc1768:
             baud; what the transmitter shifts out is written to it.
         analog_mv: the three ADC inputs (AD0.0-AD0.2) [mV] now, called per conversion.
         main_range: the address range of ``main`` (the idle loop), to sleep while it spins.
+        loop_head: the first instruction of main's loop (0: unknown): a slice ends as soon as
+            the loop has gone round once without touching a peripheral, so an idle CPU does
+            not spin through thousands of emulated instructions.
     """
 
     def __init__(self, image: bytes, uart_fd: int, analog_mv: Callable[[], tuple[int, int, int]],
-                 main_range: tuple[int, int], clock: Callable[[], float] = time.monotonic) -> None:
+                 main_range: tuple[int, int], clock: Callable[[], float] = time.monotonic,
+                 loop_head: int = 0) -> None:
         self.image = image
         self.uart_fd = uart_fd
         self.analog_mv = analog_mv
@@ -114,10 +146,18 @@ class Lpc1768:
         self.spike_channel: int | None = None
         self.lock = threading.RLock()
         self._host_bytes: deque[int] = deque()
+        self._tx_out = bytearray()
+        self._tx_out_since = 0.0
         self._rsid = 0x1  # POR
         self.mmio_accesses = 0
-        self._analog = (0, 0, 0)
+        #: UART0 interrupts whose source was the character time-out: bytes that waited for
+        #: it (3.5 to 4.5 character times) because the FIFO held fewer than its trigger level.
+        self.character_timeouts = 0
+        self._analog: tuple[int, int, int] | None = None
         self.uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB | UC_MODE_MCLASS)
+        self.regs = _Registers(self.uc)
+        #: Set when a register that decides the command pins' volts was written.
+        self.outputs_dirty = True
         self.uc.mem_map(0, FLASH_BYTES, UC_PROT_ALL)
         self.uc.mem_map(SRAM, SRAM_BYTES, UC_PROT_ALL)
         self.uc.mem_map(0x2007_C000, 0x8000, UC_PROT_ALL)  # AHB SRAM (unused)
@@ -125,6 +165,9 @@ class Lpc1768:
         self.uc.mmio_map(0x2009_C000, 0x4000, self._read, 0x2009_C000, self._write, 0x2009_C000)
         self.uc.mmio_map(0xE000_E000, 0x1000, self._read, 0xE000_E000, self._write, 0xE000_E000)
         self.uc.mem_write(0, image)
+        self._head_accesses = -1
+        if loop_head:
+            self.uc.hook_add(UC_HOOK_CODE, self._at_loop_head, begin=loop_head, end=loop_head)
         self._boot_rom_checks()
         self.reset("power-on")
 
@@ -182,9 +225,9 @@ class Lpc1768:
         sp, pc = struct.unpack_from("<2I", self.image)
         for reg in (r.UC_ARM_REG_R0, r.UC_ARM_REG_R1, r.UC_ARM_REG_R2, r.UC_ARM_REG_R3,
                     r.UC_ARM_REG_R12, r.UC_ARM_REG_LR):
-            self.uc.reg_write(reg, 0)
-        self.uc.reg_write(r.UC_ARM_REG_PRIMASK, 0)
-        self.uc.reg_write(r.UC_ARM_REG_SP, sp)
+            self.regs.write(reg, 0)
+        self.regs.write(r.UC_ARM_REG_PRIMASK, 0)
+        self.regs.write(r.UC_ARM_REG_SP, sp)
         self.pc = pc
 
     # -- clocks -------------------------------------------------------------------------------
@@ -581,16 +624,22 @@ class Lpc1768:
         u = self.uart
         if not self.pconp >> 3 & 1 or self._pin_function(0, 2) != 1:
             return
-        out = bytearray()
+        out = self._tx_out
         while u.tx and now >= u.shifting_until:
+            if not out:
+                self._tx_out_since = now
             start = max(u.shifting_until, now - self.char_s)
             out.append(u.tx.popleft())
             u.shifting_until = start + self.char_s
             if not u.tx:
                 u.thre_pending = True
-        if out:
+        # To the host in packets, as the mbed's USB interface chip sends them: when the
+        # transmitter falls silent, at 64 bytes, or after 1 ms (each write to the pty wakes
+        # the reader, and on a loaded machine costs this thread its turn).
+        if out and (not u.tx or len(out) >= 64 or now - self._tx_out_since >= 1e-3):
             with contextlib.suppress(OSError):
                 os.write(self.uart_fd, bytes(out))
+            out.clear()
         if self._pin_function(0, 3) != 1:
             return
         while self._host_bytes and now >= u.next_rx_at:
@@ -716,6 +765,8 @@ class Lpc1768:
             self.adc_read_at[channel] = now
         if index < 0:
             return 0
+        if self._analog is None:  # once per slice, when the ADC is read
+            self._analog = self.analog_mv()
         mv = self._analog[channel] if channel < 3 else 0
         counts = min(4095, round(mv * 4095 / 3300))
         if channel == self.spike_channel and index % 3 == 0:
@@ -795,40 +846,45 @@ class Lpc1768:
 
     def _push_exception(self, number: int) -> None:
         uc = self.uc
-        sp = uc.reg_read(r.UC_ARM_REG_SP)
-        xpsr = uc.reg_read(r.UC_ARM_REG_XPSR) | (1 << 24)
+        sp = self.regs.read(r.UC_ARM_REG_SP)
+        xpsr = self.regs.read(r.UC_ARM_REG_XPSR) | (1 << 24)
         aligned = sp & 4
         sp = (sp - 32 - aligned) & 0xFFFF_FFFF
-        frame = [uc.reg_read(x) for x in (r.UC_ARM_REG_R0, r.UC_ARM_REG_R1, r.UC_ARM_REG_R2,
+        frame = [self.regs.read(x) for x in (r.UC_ARM_REG_R0, r.UC_ARM_REG_R1, r.UC_ARM_REG_R2,
                                           r.UC_ARM_REG_R3, r.UC_ARM_REG_R12, r.UC_ARM_REG_LR)]
         frame += [self.pc & ~1, (xpsr & ~0x1FF) | (aligned << 7)]
         uc.mem_write(sp, struct.pack("<8I", *frame))
-        uc.reg_write(r.UC_ARM_REG_SP, sp)
-        uc.reg_write(r.UC_ARM_REG_LR, EXC_RETURN)
+        self.regs.write(r.UC_ARM_REG_SP, sp)
+        self.regs.write(r.UC_ARM_REG_LR, EXC_RETURN)
         (handler,) = struct.unpack_from("<I", self.image, 4 * number)
         self.pc = handler
         self.active_exception = number
 
     def _pop_exception(self) -> None:
         uc = self.uc
-        sp = uc.reg_read(r.UC_ARM_REG_SP)
+        sp = self.regs.read(r.UC_ARM_REG_SP)
         r0, r1, r2, r3, r12, lr, pc, xpsr = struct.unpack("<8I", uc.mem_read(sp, 32))
         for reg, value in ((r.UC_ARM_REG_R0, r0), (r.UC_ARM_REG_R1, r1), (r.UC_ARM_REG_R2, r2),
                            (r.UC_ARM_REG_R3, r3), (r.UC_ARM_REG_R12, r12),
                            (r.UC_ARM_REG_LR, lr)):
-            uc.reg_write(reg, value)
-        uc.reg_write(r.UC_ARM_REG_XPSR, xpsr & ~0x1FF)
-        uc.reg_write(r.UC_ARM_REG_SP, sp + 32 + (4 if xpsr & 0x200 else 0))
+            self.regs.write(reg, value)
+        self.regs.write(r.UC_ARM_REG_XPSR, xpsr & ~0x1FF)
+        self.regs.write(r.UC_ARM_REG_SP, sp + 32 + (4 if xpsr & 0x200 else 0))
         self.pc = pc | 1
         self.active_exception = 0
 
     def _take_interrupt(self) -> None:
-        if self.active_exception or self.uc.reg_read(r.UC_ARM_REG_PRIMASK) & 1:
+        if self.active_exception:
+            return
+        uart = self.nvic_enabled >> UART0_IRQ & 1 and self._uart_irq()
+        if not (self.systick_pending or uart) or self.regs.read(r.UC_ARM_REG_PRIMASK) & 1:
             return
         if self.systick_pending:
             self.systick_pending = False
             self._push_exception(SYSTICK_EXCEPTION)
-        elif self.nvic_enabled >> UART0_IRQ & 1 and self._uart_irq():
+        else:
+            if self._uart_iir(clear=False) & 0xF == 0xC:
+                self.character_timeouts += 1
             self._push_exception(16 + UART0_IRQ)
 
     # -- running ------------------------------------------------------------------------------
@@ -838,9 +894,37 @@ class Lpc1768:
         with self.lock:
             self._host_bytes.extend(data)
 
+    def _at_loop_head(self, uc: Uc, address: int, size: int, data: object) -> None:
+        if self._head_accesses == self.mmio_accesses:
+            uc.emu_stop()  # once round the loop without a peripheral access: idle
+        self._head_accesses = self.mmio_accesses
+
+    def idle_for(self) -> float:
+        """Seconds until the next event that needs the CPU: a SysTick, the TX FIFO running
+        empty (THRE), the next host byte reaching the receiver, the WDT."""
+        with self.lock:
+            now = self.clock()
+            events = [now + 0.002]
+            s = self.systick
+            if s["csr"] & 3 == 3:
+                events.append(s["cvr_at"] + self._systick_period())
+            u = self.uart
+            if u.tx:
+                events.append(max(u.shifting_until, now) + len(u.tx) * self.char_s)
+            if self._host_bytes:  # wake when the burst is in (the FIFO holds 16)
+                burst = min(len(self._host_bytes), 14)
+                events.append(max(u.next_rx_at, now) + (burst - 1) * self.char_s)
+            if u.rx:
+                events.append(u.last_rx_activity + 4 * self.char_s)
+            w = self.wdt
+            if w["running"] and w["mod"] & 2:
+                events.append(w["fed_at"] + w["tc"] / 1e6)
+            return max(0.0, min(events) - now)
+
     def step(self) -> bool:
         """One slice: the peripherals to now, an interrupt if one is due, then the CPU.
-        Returns True if the CPU is idle in the main loop (the caller may sleep)."""
+        Returns True if the CPU is idle in the main loop (the caller may wait
+        :meth:`idle_for`)."""
         with self.lock:
             now = self.clock()
             if self._wdt_expired(now):
@@ -850,14 +934,15 @@ class Lpc1768:
             self._systick_step(now)
             self._take_interrupt()
             start = self.pc
-            self._analog = self.analog_mv()
+            self._analog = None
             accesses_before = self.mmio_accesses
+            self._head_accesses = -1
             took_exception = bool(self.active_exception)
         try:
             self.uc.emu_start(start | 1, 0xFFFF_FFFF, count=SLICE_INSTRUCTIONS)
-            self.pc = self.uc.reg_read(r.UC_ARM_REG_PC)
+            self.pc = self.regs.read(r.UC_ARM_REG_PC)
         except UcError as exc:
-            pc = self.uc.reg_read(r.UC_ARM_REG_PC)
+            pc = self.regs.read(r.UC_ARM_REG_PC)
             if pc == EXC_RETURN & ~1 and self.active_exception:
                 with self.lock:
                     self._pop_exception()
@@ -866,8 +951,7 @@ class Lpc1768:
                 raise
         self.instructions_since_reset += SLICE_INSTRUCTIONS
         with self.lock:
-            pending = self.systick_pending or self._host_bytes or self.uart.tx or \
-                self._uart_irq()
+            pending = self.systick_pending or self._uart_irq()
             return (not self.active_exception and not pending and not took_exception
                     and self.mmio_accesses == accesses_before
                     and self.main_range[0] <= self.pc < self.main_range[1])
@@ -892,6 +976,22 @@ def elf_symbols(elf: Path) -> dict[str, tuple[int, int]]:
         if len(fields) == 4:
             table[fields[3]] = (int(fields[0], 16), int(fields[1], 16))
     return table
+
+
+def loop_head(elf: Path, main_range: tuple[int, int]) -> int:
+    """The target of main's furthest backward branch: the head of its endless loop."""
+    start, end = main_range
+    done = subprocess.run(["arm-none-eabi-objdump", "-d", f"--start-address={start}",
+                           f"--stop-address={end}", str(elf)], capture_output=True, text=True,
+                          check=True)
+    targets = []
+    for line in done.stdout.splitlines():
+        fields = line.split("\t")
+        if len(fields) >= 4 and fields[2].strip() in ("b.n", "b.w", "b"):
+            at, target = int(fields[0].strip(" :"), 16), int(fields[3].split()[0], 16)
+            if start <= target < at:
+                targets.append(target)
+    return min(targets, default=0)
 
 
 # struct board (firmware/core/board.h) on the Cortex-M3's EABI layout
@@ -954,6 +1054,7 @@ class ArmBoard:
             raise RuntimeError(f"struct board is {size} bytes, the model reads {BOARD_BYTES}")
         main, size = symbols["main"]
         self._main_range = (main & ~1, (main & ~1) + size)
+        self._loop_head = loop_head(build / "labd-board.elf", self._main_range)
         self._clock = time.monotonic
         self._regulators = RegulatorBank(calibration or RegulatorCalibration.nominal(),
                                          regulator_lag_s, t0=self._clock())
@@ -999,7 +1100,8 @@ class ArmBoard:
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         self._port = os.ttyname(slave)
-        self.chip = Lpc1768(self.image, master, self._analog_mv, self._main_range, self._clock)
+        self.chip = Lpc1768(self.image, master, self._analog_mv, self._main_range, self._clock,
+                            self._loop_head)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="lpc1768", daemon=True)
         self._thread.start()
@@ -1027,8 +1129,10 @@ class ArmBoard:
                 with self._synced:
                     self._slices += 1
                     self._synced.notify_all()
-                if idle:  # the main loop spins: wait for the host or the next tick
-                    select.select([self._master], [], [], 0.0005)
+                if idle:  # the main loop spins: wait for the host or the next event
+                    wait = self.chip.idle_for()
+                    if wait > 0:
+                        select.select([self._master], [], [], wait)
         except BaseException as exc:  # reported by sync() and stop()
             self._error = exc
             with self._synced:
