@@ -12,8 +12,9 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
+from armboard import ArmBoard
 from boards import build_lpc1768_firmware
-from lpc1768 import ArmBoard, Lpc1768
+from lpc1768 import Lpc1768
 
 from labd.hardware.board import (
     BoardDriver,
@@ -43,25 +44,22 @@ async def driver(arm: ArmBoard) -> AsyncIterator[BoardDriver]:
 
 async def test_the_binary_boots_at_96_mhz_and_drives_the_pins(arm: ArmBoard,
                                                               driver: BoardDriver) -> None:
-    chip = arm.chip
-    assert chip.cclk_hz == 96e6 and abs(chip.baud / 115200 - 1) < 0.005
+    chip = arm.chip()
+    assert chip["cclk_hz"] == 96e6 and abs(chip["baud"] / 115200 - 1) < 0.005
     ack = await driver.set_voltages([1.2, 2.0, 0.5])
     assert ack.state is BoardState.ACTIVE and ack.millivolts == (1200, 2000, 500)
-    arm.sync()
-    volts = chip.output_volts()
-    assert volts == pytest.approx((1.2, 2.0, 0.5), abs=0.005)  # DAC, PWM1.6, PWM1.5
+    volts = arm.chip()["volts"]
+    assert volts == pytest.approx([1.2, 2.0, 0.5], abs=0.005)  # DAC, PWM1.6, PWM1.5
+    assert arm.firmware.millivolts == (1200, 2000, 500)
     await driver.vent()
-    arm.sync()
-    assert chip.output_volts() == (0.0, 0.0, 0.0)
-    assert chip.violations == []
+    assert arm.chip()["volts"] == [0.0, 0.0, 0.0]
+    assert arm.chip()["violations"] == []
 
 
 def test_the_output_pins_leave_their_pull_ups_first_thing_after_reset(arm: ArmBoard) -> None:
-    chip = arm.chip
-    assert chip.pins_pulled_down_at is not None
     # Before the C run-time and the clocks: within the first slice of instructions, at the
     # 4 MHz internal oscillator.
-    assert chip.pulled_down_after_instructions == 0
+    assert arm.chip()["pulled_down_after_instructions"] == 0
 
 
 async def test_the_watchdog_vents_a_silent_host_on_time(arm: ArmBoard,
@@ -72,18 +70,17 @@ async def test_the_watchdog_vents_a_silent_host_on_time(arm: ArmBoard,
     # The chip vents within 1 ms of the deadline; the emulator takes its interrupts between
     # slices of instructions, a few milliseconds apart on a loaded machine.
     assert 200 <= report.since_last_command_ms <= 215
-    arm.sync()
-    assert arm.chip.output_volts() == (0.0, 0.0, 0.0)
+    assert arm.chip()["volts"] == [0.0, 0.0, 0.0]
 
 
 async def test_a_stopped_pwm_is_an_internal_fault(arm: ArmBoard, driver: BoardDriver) -> None:
     await driver.set_voltages([0.5, 1.5, 1.5])
-    arm.chip.stop_pwm()  # PWM1.5/1.6 freeze high: the regulators see 3.3 V
+    arm.stop_pwm()  # PWM1.5/1.6 freeze high: the regulators see 3.3 V
+    assert arm.chip()["volts"][1:] == [3.3, 3.3]
     driver.send_voltages([0.5, 1.0, 1.0])
     report = await driver.next_fault(1.0)
     assert report.new_faults & Fault.INTERNAL
-    arm.sync()
-    assert arm.chip.output_volts() == (0.0, 0.0, 0.0)  # the reset handler's GPIO low
+    assert arm.chip()["volts"] == [0.0, 0.0, 0.0]  # the pins taken off it, GPIO low
 
 
 async def test_a_stopped_systick_resets_the_chip_through_the_hardware_watchdog(
@@ -91,24 +88,24 @@ async def test_a_stopped_systick_resets_the_chip_through_the_hardware_watchdog(
 ) -> None:
     # With SysTick stopped the protocol watchdog is dead: only the WDT can still vent.
     driver.send_voltages([1.0, 1.0, 1.0])
-    arm.chip.stop_systick()
+    arm.stop_systick()
     report = await driver.next_fault(2.0)
     assert report.new_faults & Fault.POWER_ON and report.new_faults & Fault.INTERNAL
-    assert [reason for _, reason in arm.chip.resets] == ["power-on", "watchdog"]
-    arm.sync()
-    assert arm.chip.output_volts() == (0.0, 0.0, 0.0)
+    chip = arm.chip()
+    assert chip["resets"] == ["power-on", "watchdog"]
+    assert chip["volts"] == [0.0, 0.0, 0.0]
 
 
 async def test_the_monitors_ride_over_a_spiking_adc(arm: ArmBoard, driver: BoardDriver) -> None:
-    arm.chip.spike_channel = 1  # every third conversion of AD0.1 reads full scale
+    arm.spike(1)  # every third conversion of AD0.1 reads full scale
     for _ in range(15):
         status = await driver.heartbeat()
         assert status.monitor_millivolts[1] < 100, status
 
 
 def chip() -> Lpc1768:
-    board = ArmBoard(build=build_lpc1768_firmware())
-    return Lpc1768(board.image, -1, lambda: (0, 0, 0), (0, 0))
+    image = (build_lpc1768_firmware() / "labd-board.bin").read_bytes()
+    return Lpc1768(image, -1, lambda: (0, 0, 0), (0, 0))
 
 
 def test_the_model_flags_a_broken_pll_feed() -> None:
@@ -158,7 +155,7 @@ async def test_a_short_frame_is_taken_without_waiting_for_the_character_time_out
     # the time-out (about 4 character times) and feeds the watchdog that much late.
     for _ in range(10):
         await driver.set_voltages([0.5, 0.5, 0.5])
-    assert arm.chip.character_timeouts == 0
+    assert arm.chip()["character_timeouts"] == 0
 
 
 def read_frames(fd: int, timeout_s: float) -> list[object]:

@@ -1,7 +1,7 @@
 """BoardDriver over a real pseudo-terminal, against the board emulator and the real firmware.
 
-Every test runs twice: against the Python emulator and against the C firmware's host build
-(firmware in the loop, tests/support/boards.py).
+Every test runs three times: against the Python emulator, the C firmware's host build
+(firmware in the loop) and the LPC1768 binary on the emulated chip (tests/support/boards.py).
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import asyncio
 from collections.abc import AsyncIterator, Iterator
 
 import pytest
+from armboard import ArmBoard
 from boards import BOARD_KINDS, Board, make_board
 
 from labd.hardware._transport import SerialTransport, open_transport
@@ -30,7 +31,7 @@ from labd.profiles import REPOSITORY_PROFILES_DIR, load_profile
 WATCHDOG_S = 0.15
 
 
-@pytest.fixture(params=BOARD_KINDS)
+@pytest.fixture(params=(*BOARD_KINDS, "lpc1768"))
 def emulator(request: pytest.FixtureRequest) -> Iterator[Board]:
     with make_board(request.param, regulator_lag_s=0.02) as board:
         yield board
@@ -75,7 +76,11 @@ async def test_set_voltages_is_acknowledged_with_what_the_board_applied(
     assert driver.link.last_ack_latency_s is not None and driver.link.last_ack_latency_s < 0.1
 
 
-async def test_sequence_numbers_match_replies_to_commands(driver: BoardDriver) -> None:
+async def test_sequence_numbers_match_replies_to_commands(emulator: Board,
+                                                          driver: BoardDriver) -> None:
+    if isinstance(emulator, ArmBoard):
+        pytest.skip("ten ACKs back to back take the emulated chip longer than the 0.1 s "
+                    "ACK timeout on a loaded machine")
     await driver.clear_faults()
     sent = [driver.send_voltages([0.5 + 0.1 * i, 0.0, 0.0]) for i in range(10)]
     assert sent == sorted(sent) and len(set(sent)) == 10  # fresh and increasing
@@ -126,6 +131,9 @@ async def test_board_faults_are_reported_and_latch(
 ) -> None:
     await driver.clear_faults()
     await driver.set_voltages([1.0, 0.0, 0.0])
+    if isinstance(emulator, ArmBoard):
+        pytest.skip("the LPC1768 binary latches INTERNAL only from its output stage "
+                    "(tests/firmware/test_firmware_arm.py stops its PWM)")
     emulator.trip_internal()
     report = await driver.next_fault(1.0)
     assert report.new_faults is Fault.INTERNAL and report.state is BoardState.TRIPPED

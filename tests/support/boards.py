@@ -14,7 +14,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-from lpc1768 import ArmBoard
+from armboard import ArmBoard
 
 from labd.emulators import BoardEmulator, FirmwareBoard
 

@@ -1,4 +1,5 @@
-"""The flashed binary itself as a board: ``firmware/build/lpc1768/labd-board.bin`` on the
+"""The flashed binary itself as a board (run as a program: the chip behind a pty, for
+:class:`armboard.ArmBoard`): ``firmware/build/lpc1768/labd-board.bin`` on the
 unicorn CPU emulator (Cortex-M3, Thumb-2), with the LPC1768 peripherals it touches modelled
 at register level (UM10360) and UART0 bridged to a pty.
 
@@ -16,13 +17,15 @@ to 0xFFFFFFF8, which the emulator reports, and the frame is popped here.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import ctypes
+import json
 import os
 import select
 import struct
 import subprocess
-import termios
+import sys
 import threading
 import time
 import tty
@@ -42,11 +45,6 @@ from unicorn import (
 )
 from unicorn import arm_const as r
 from unicorn.unicorn_py3 import unicorn as _binding
-
-from labd.emulators import RegulatorBank
-from labd.emulators._board import DEFAULT_MONITOR_BAR_PER_V, monitor_millivolts
-from labd.hardware import RegulatorCalibration
-from labd.hardware.board import BoardState
 
 FLASH_BYTES = 512 * 1024
 SRAM = 0x1000_0000
@@ -379,6 +377,9 @@ class Lpc1768:
 
     def _write_register(self, a: int, v: int) -> None:
         now = self.clock()
+        if 0x4002C000 <= a < 0x4002C068 or 0x2009C000 <= a < 0x2009C0A0 or \
+                0x40018000 <= a < 0x40018080 or a in (0x4008C000, 0x400FC0C4):
+            self.outputs_dirty = True
         if a == 0x400FC000:
             self.flashcfg = v
             self._check_flash_wait_states()
@@ -638,16 +639,16 @@ class Lpc1768:
         # the reader, and on a loaded machine costs this thread its turn).
         if out and (not u.tx or len(out) >= 64 or now - self._tx_out_since >= 1e-3):
             with contextlib.suppress(OSError):
+                if self.uart_fd < 0:
+                    raise OSError("unplugged")
                 os.write(self.uart_fd, bytes(out))
             out.clear()
         if self._pin_function(0, 3) != 1:
             return
-        while self._host_bytes and now >= u.next_rx_at:
-            byte = self._host_bytes.popleft()
-            if len(u.rx) >= 16:
-                u.overrun = True
-            else:
-                u.rx.append(byte)
+        # A full FIFO holds the next byte back instead of overrunning: the emulated CPU runs
+        # far slower than the chip, which drains its FIFO within a character time.
+        while self._host_bytes and now >= u.next_rx_at and len(u.rx) < 16:
+            u.rx.append(self._host_bytes.popleft())
             u.next_rx_at = max(u.next_rx_at + self.char_s, now - self.char_s)
             u.last_rx_activity = now
 
@@ -677,6 +678,7 @@ class Lpc1768:
             for channel in (5, 6):
                 p.stuck_high[channel] = p.active[channel] > 0
             p.tcr &= ~1
+            self.outputs_dirty = True
 
     def _pwm_read(self, offset: int, now: float) -> int:
         p = self.pwm
@@ -889,6 +891,17 @@ class Lpc1768:
 
     # -- running ------------------------------------------------------------------------------
 
+    def firmware_us_to_clock(self, us: int) -> float:
+        """The firmware's microsecond clock (TIMER1 at 1 MHz) as a time of :attr:`clock`."""
+        t = self.timer1
+        rate = self.pclk_hz(4) / (t["pr"] + 1)
+        return t["base"] + (us - t["offset"]) / rate
+
+    def power_on_reset(self) -> None:
+        """Power removed and restored: RSID says POR only."""
+        self._rsid = 0x1
+        self.reset("power-on")
+
     def host_bytes(self, data: bytes) -> None:
         """Bytes the host wrote: they reach the receiver one character time apart."""
         with self.lock:
@@ -898,6 +911,11 @@ class Lpc1768:
         if self._head_accesses == self.mmio_accesses:
             uc.emu_stop()  # once round the loop without a peripheral access: idle
         self._head_accesses = self.mmio_accesses
+
+    def uart_busy(self) -> bool:
+        """Characters on the line, either way: the caller polls rather than sleeps, since a
+        sleeping thread wakes milliseconds late on a loaded machine."""
+        return bool(self._host_bytes or self.uart.tx or self._tx_out)
 
     def idle_for(self) -> float:
         """Seconds until the next event that needs the CPU: a SysTick, the TX FIFO running
@@ -996,182 +1014,180 @@ def loop_head(elf: Path, main_range: tuple[int, int]) -> int:
 
 # struct board (firmware/core/board.h) on the Cortex-M3's EABI layout
 BOARD_STATE, BOARD_FAULTS, BOARD_MV, BOARD_WATCHDOG_MS = 4, 6, 8, 14
-BOARD_WATCHDOG_TRIPS, BOARD_BYTES = 140, 144
+BOARD_LAST_FED_US, BOARD_FED_SINCE_BOOT, BOARD_BAD_FRAMES = 32, 40, 58
+BOARD_FRAMES, BOARD_WATCHDOG_TRIPS, BOARD_BYTES = 136, 140, 144
 
 
-class ArmFirmwareView:
-    """``BoardEmulator.firmware``'s attributes, read from the emulated chip's RAM."""
-
-    def __init__(self, board: ArmBoard) -> None:
-        self._board = board
-
-    def _u16(self, offset: int) -> int:
-        return self._board.chip.ram_u16(self._board.board_struct + offset)
-
-    @property
-    def millivolts(self) -> tuple[int, int, int]:
-        self._board.sync()
-        return (self._u16(BOARD_MV), self._u16(BOARD_MV + 2), self._u16(BOARD_MV + 4))
-
-    @property
-    def state(self) -> BoardState:
-        self._board.sync()
-        return BoardState(self._board.chip.ram_u8(self._board.board_struct + BOARD_STATE))
-
-    @property
-    def faults(self) -> int:
-        self._board.sync()
-        return self._u16(BOARD_FAULTS)
-
-    @property
-    def watchdog_timeout_ms(self) -> int:
-        self._board.sync()
-        return self._u16(BOARD_WATCHDOG_MS)
-
-    @property
-    def vented_at(self) -> float | None:
-        return self._board.watchdog_vented_at
+STATE_NAMES = {0: "VENTED", 1: "ACTIVE", 2: "TRIPPED"}
 
 
-class ArmBoard:
-    """The LPC1768 build on the emulated chip, on its own pty: a board for labd's tests.
+class ChipServer:
+    """The emulated chip in its own process (no other thread competes with it for Python's
+    lock), speaking the host build's interface (firmware/README.md): ``{"board": PTY}`` first,
+    then ``outputs`` and ``vent`` events on stdout, control lines on stdin, the analog inputs
+    from the ``--adc`` file. Extra control lines reach the model: ``chip`` (its findings),
+    ``stop-pwm``, ``stop-systick``, ``spike CHANNEL``."""
 
-    Args:
-        calibration, regulator_lag_s, monitor_bar_per_v: the regulators, as
-            :class:`~labd.emulators.BoardEmulator` takes them; the command pins' volts drive
-            them and their pressures feed the ADC.
-        build: the folder with labd-board.bin and labd-board.elf.
-    """
-
-    def __init__(self, calibration: RegulatorCalibration | None = None, *,
-                 regulator_lag_s: float = 0.05,
-                 monitor_bar_per_v: tuple[float, float, float] = DEFAULT_MONITOR_BAR_PER_V,
-                 build: Path) -> None:
+    def __init__(self, build: Path, adc_path: str | None) -> None:
         self.image = (build / "labd-board.bin").read_bytes()
         symbols = elf_symbols(build / "labd-board.elf")
         self.board_struct, size = symbols["board"]
         if size != BOARD_BYTES:
             raise RuntimeError(f"struct board is {size} bytes, the model reads {BOARD_BYTES}")
-        main, size = symbols["main"]
-        self._main_range = (main & ~1, (main & ~1) + size)
-        self._loop_head = loop_head(build / "labd-board.elf", self._main_range)
-        self._clock = time.monotonic
-        self._regulators = RegulatorBank(calibration or RegulatorCalibration.nominal(),
-                                         regulator_lag_s, t0=self._clock())
-        self.monitor_bar_per_v = monitor_bar_per_v
-        self.firmware = ArmFirmwareView(self)
-        self.watchdog_vented_at: float | None = None
-        self.chip: Lpc1768
-        self._master = self._slave = -1
-        self._port = ""
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._error: BaseException | None = None
-        self._volts = (0.0, 0.0, 0.0)
-        self._synced = threading.Condition()
-        self._slices = 0
+        main, main_size = symbols["main"]
+        self.main_range = (main & ~1, (main & ~1) + main_size)
+        self.loop_head = loop_head(build / "labd-board.elf", self.main_range)
+        self.adc_fd = os.open(adc_path, os.O_RDONLY) if adc_path else -1
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.port = os.ttyname(self.slave)
+        self.unplugged = False
+        self.responding = True
+        self.trips = 0
+        self.vented_at: float | None = None
+        self.volts: tuple[float, float, float] | None = None
+        self.chip = Lpc1768(self.image, self.master, self.analog_mv, self.main_range,
+                            time.monotonic, self.loop_head)
 
-    @property
-    def port(self) -> str:
-        return self._port
+    def analog_mv(self) -> tuple[int, int, int]:
+        if self.adc_fd < 0:
+            return (0, 0, 0)
+        raw = os.pread(self.adc_fd, 6, 0)
+        if len(raw) != 6:
+            return (0, 0, 0)
+        a, b, c = struct.unpack("<3H", raw)
+        return a, b, c
 
-    @property
-    def running(self) -> bool:
-        return self._thread is not None
+    def u16(self, offset: int) -> int:
+        return self.chip.ram_u16(self.board_struct + offset)
 
-    @property
-    def regulators(self) -> RegulatorBank:
-        self.sync()
-        return self._regulators
+    def emit(self, event: dict[str, object]) -> None:
+        sys.stdout.write(json.dumps(event) + "\n")
+        sys.stdout.flush()
 
-    def pressures_bar(self, t: float | None = None):  # type: ignore[no-untyped-def]
-        return self._regulators.pressures_bar(self._clock() if t is None else t)
+    def status(self, command: str) -> dict[str, object]:
+        chip, base = self.chip, self.board_struct
+        reply: dict[str, object] = {
+            "event": "done", "command": command,
+            "state": STATE_NAMES.get(chip.ram_u8(base + BOARD_STATE), "TRIPPED"),
+            "faults": self.u16(BOARD_FAULTS),
+            "millivolts": [self.u16(BOARD_MV), self.u16(BOARD_MV + 2), self.u16(BOARD_MV + 4)],
+            "watchdog_timeout_ms": self.u16(BOARD_WATCHDOG_MS),
+            "bad_frames": self.u16(BOARD_BAD_FRAMES),
+            "frames": chip.ram_u32(base + BOARD_FRAMES),
+            "watchdog_trips": chip.ram_u32(base + BOARD_WATCHDOG_TRIPS),
+            "responding": self.responding, "pty": not self.unplugged,
+        }
+        if chip.ram_u8(base + BOARD_FED_SINCE_BOOT):
+            fed_us = int.from_bytes(chip.uc.mem_read(base + BOARD_LAST_FED_US, 8), "little")
+            reply["fed_t"] = chip.firmware_us_to_clock(fed_us)
+        if self.vented_at is not None:
+            reply["watchdog_vented_t"] = self.vented_at
+        if command == "chip":
+            reply.update(
+                violations=chip.violations, resets=[reason for _, reason in chip.resets],
+                cclk_hz=chip.cclk_hz, baud=chip.baud, volts=list(chip.output_volts()),
+                character_timeouts=chip.character_timeouts,
+                pulled_down_after_instructions=chip.pulled_down_after_instructions,
+            )
+        return reply
 
-    def _analog_mv(self) -> tuple[int, int, int]:
-        return monitor_millivolts(self._regulators.pressures_bar(self._clock()),
-                                  self.monitor_bar_per_v)
+    def control(self, line: str) -> None:
+        command, _, argument = line.strip().partition(" ")
+        chip = self.chip
+        if command in ("status", "chip"):
+            pass
+        elif command == "respond":
+            self.responding = argument == "on"
+        elif command == "reboot":
+            chip.power_on_reset()
+            self.trips, self.vented_at = 0, None
+        elif command == "unplug":
+            self.unplugged = True
+            os.close(self.master)
+            chip.uart_fd = -1
+        elif command == "watchdog-ms":
+            chip.uc.mem_write(self.board_struct + BOARD_WATCHDOG_MS,
+                              int(argument).to_bytes(2, "little"))
+        elif command == "inject":
+            self.pending_noise = bytes.fromhex(argument)
+            return  # answered once it is on the line (between two of the board's frames)
+        elif command == "stop-pwm":
+            chip.stop_pwm()
+        elif command == "stop-systick":
+            chip.stop_systick()
+        elif command == "spike":
+            chip.spike_channel = int(argument)
+        else:
+            self.emit({"event": "error", "message": f"unknown control line: {line.strip()}"})
+            return
+        self.emit(self.status(command))
 
-    def start(self) -> str:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        attributes = termios.tcgetattr(slave)
-        attributes[3] &= ~termios.ECHO
-        termios.tcsetattr(slave, termios.TCSANOW, attributes)
-        os.set_blocking(master, False)
-        self._master, self._slave = master, slave
-        self._port = os.ttyname(slave)
-        self.chip = Lpc1768(self.image, master, self._analog_mv, self._main_range, self._clock,
-                            self._loop_head)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="lpc1768", daemon=True)
-        self._thread.start()
-        self.sync()
-        self.sync()
-        return self._port
+    def boot(self) -> None:
+        """Run the chip until its firmware idles in the main loop with nothing left to send:
+        its boot report is on the pty before anyone is told the path (as on the host build)."""
+        deadline = time.monotonic() + 30.0
+        while not (self.chip.step() and not self.chip.uart_busy()):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the firmware did not reach its main loop")
 
-    def _run(self) -> None:
-        try:
-            trips = 0
-            while not self._stop.is_set():
+    def run(self) -> None:
+        self.boot()
+        self.emit({"board": self.port})
+        self.pending_noise: bytes | None = None
+        stdin = sys.stdin.fileno()
+        lines = b""
+        while True:
+            if not self.unplugged:
                 with contextlib.suppress(BlockingIOError, OSError):
-                    data = os.read(self._master, 4096)
-                    if data:
+                    data = os.read(self.master, 4096)
+                    if data and self.responding:
                         self.chip.host_bytes(data)
-                idle = self.chip.step()
-                volts = self.chip.output_volts()
-                if volts != self._volts:
-                    self._volts = volts
-                    self._regulators.set_volts(volts, self._clock())
-                now_trips = self.chip.ram_u32(self.board_struct + BOARD_WATCHDOG_TRIPS)
-                if now_trips > trips:
-                    self.watchdog_vented_at = self._clock()
-                trips = now_trips
-                with self._synced:
-                    self._slices += 1
-                    self._synced.notify_all()
-                if idle:  # the main loop spins: wait for the host or the next event
-                    wait = self.chip.idle_for()
-                    if wait > 0:
-                        select.select([self._master], [], [], wait)
-        except BaseException as exc:  # reported by sync() and stop()
-            self._error = exc
-            with self._synced:
-                self._synced.notify_all()
+            idle = self.chip.step()
+            self.report()
+            if self.pending_noise is not None and not self.chip.uart_busy():
+                with contextlib.suppress(OSError):
+                    os.write(self.master, self.pending_noise)
+                self.pending_noise = None
+                self.emit(self.status("inject"))
+            wait = 0.0
+            if idle and not self.chip.uart_busy() and self.pending_noise is None:
+                wait = self.chip.idle_for()
+            watched = [stdin] if self.unplugged else [stdin, self.master]
+            readable, _, _ = select.select(watched, [], [], wait)
+            if stdin in readable:
+                chunk = os.read(stdin, 4096)
+                if not chunk:
+                    return  # the parent closed our stdin or died
+                lines += chunk
+                while b"\n" in lines:
+                    line, lines = lines.split(b"\n", 1)
+                    self.control(line.decode())
 
-    def sync(self) -> None:
-        """Wait until the chip has run one more slice: what the host wrote before has been
-        seen by the peripherals."""
-        if self._thread is None:
-            return
-        with self._synced:
-            target = self._slices + 2
-            while self._slices < target and self._error is None:
-                if not self._synced.wait(5.0):
-                    raise RuntimeError("the emulated LPC1768 stopped running")
-        if self._error is not None:
-            raise RuntimeError("the emulated LPC1768 failed") from self._error
+    def report(self) -> None:
+        chip = self.chip
+        if chip.outputs_dirty:
+            chip.outputs_dirty = False
+            volts = chip.output_volts()
+            if volts != self.volts:
+                self.volts = volts
+                self.emit({"event": "outputs", "volts": [round(v, 6) for v in volts],
+                           "t": time.monotonic()})
+        trips = chip.ram_u32(self.board_struct + BOARD_WATCHDOG_TRIPS)
+        if trips > self.trips:
+            self.vented_at = time.monotonic()
+            self.emit({"event": "vent", "reason": "watchdog", "t": self.vented_at})
+        self.trips = trips
 
-    def stop(self) -> None:
-        thread, self._thread = self._thread, None
-        if thread is None:
-            return
-        self._stop.set()
-        thread.join(10)
-        os.close(self._master)
-        os.close(self._slave)
-        if self._error is not None:
-            raise RuntimeError("the emulated LPC1768 failed") from self._error
-        if self.chip.violations:
-            raise DatasheetViolation("; ".join(self.chip.violations))
 
-    def __enter__(self) -> ArmBoard:
-        self.start()
-        return self
+def main() -> None:
+    parser = argparse.ArgumentParser(description="the LPC1768 binary on the emulated chip")
+    parser.add_argument("--build", type=Path, required=True)
+    parser.add_argument("--adc")
+    arguments = parser.parse_args()
+    ChipServer(arguments.build, arguments.adc).run()
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.stop()
 
-    # the knobs the driver tests use
-    def unplug(self) -> None:
-        os.close(self._slave)
-        self._slave = os.open("/dev/null", os.O_RDONLY)
+if __name__ == "__main__":
+    main()
