@@ -634,10 +634,10 @@ class Lpc1768:
             u.shifting_until = start + self.char_s
             if not u.tx:
                 u.thre_pending = True
-        # To the host in packets, as the mbed's USB interface chip sends them: when the
-        # transmitter falls silent, at 64 bytes, or after 1 ms (each write to the pty wakes
-        # the reader, and on a loaded machine costs this thread its turn).
-        if out and (not u.tx or len(out) >= 64 or now - self._tx_out_since >= 1e-3):
+        # To the host in packets, as the mbed's USB interface chip sends them: at the end of
+        # a frame (its 0x00), at 64 bytes, or 1 ms after the first byte (each write to the
+        # pty wakes the reader, and on a loaded machine costs this process its turn).
+        if out and (out[-1] == 0 or len(out) >= 64 or now - self._tx_out_since >= 1e-3):
             with contextlib.suppress(OSError):
                 if self.uart_fd < 0:
                     raise OSError("unplugged")
