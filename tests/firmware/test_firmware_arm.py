@@ -191,3 +191,12 @@ def test_the_board_reports_its_boot_and_a_watchdog_trip_unasked(tmp_path: Path) 
             assert report.new_faults is Fault.WATCHDOG
         finally:
             os.close(fd)
+
+
+def test_the_model_flags_what_the_boot_rom_would_refuse() -> None:
+    image = bytearray((build_lpc1768_firmware() / "labd-board.bin").read_bytes())
+    image[0x1C] ^= 1  # the checksum no longer makes the vectors sum to 0
+    image[0x2FC:0x300] = (0x43218765).to_bytes(4, "little")  # CRP3: SWD and ISP locked out
+    lpc = Lpc1768(bytes(image), -1, lambda: (0, 0, 0), (0, 0))
+    assert any(v.startswith("boot ROM: the first eight vectors") for v in lpc.violations)
+    assert "boot ROM: code read protection 0x43218765 at 0x2FC" in lpc.violations
