@@ -291,9 +291,20 @@ def _headers(token: str | None, name: str) -> dict[str, str]:
 class LabdClient:
     """A blocking client for one daemon.
 
-    ``token`` authorises writes (default: ``$LABD_TOKEN``); ``name`` tells the daemon who made
-    each change (it lands in the run's events). ``transport`` replaces the network, e.g. an
-    ``httpx.MockTransport`` in tests. Use it as a context manager, or call :meth:`close`.
+    ``base_url``: the daemon's address (``labd serve`` prints it). ``token`` authorises writes
+    (default: ``$LABD_TOKEN``; reads and the e-stop need none). ``name`` tells the daemon who
+    made each change (it lands in the run's events). ``timeout_s`` bounds each request.
+    ``transport`` replaces the network, e.g. an ``httpx.MockTransport`` in tests; ``poll_s``,
+    ``sleep`` and ``clock`` are the waits' polling period and time source. Use it as a context
+    manager, or call :meth:`close`.
+
+    Reading theta::
+
+        with LabdClient() as lab:
+            theta = lab.status()["measurement"]["theta_rad"]
+
+    Every method raises :class:`LabdConnectionError` when no daemon answers and
+    :class:`LabdAPIError` (:class:`LabdAuthError` for a missing or wrong token) when it refuses.
     """
 
     def __init__(
@@ -324,38 +335,69 @@ class LabdClient:
         self._http.close()
 
     def __enter__(self) -> Self:
+        """The client itself; leaving the block closes it."""
         return self
 
     def __exit__(
         self, kind: type[BaseException] | None, exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
+        """Close the connection pool."""
         self.close()
 
     # -- status and safety -----------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
-        """``GET /api/status``: state, setpoint, measurement, command, timing, faults, ..."""
+        """``GET /api/status``: everything the dashboard shows, as one dict.
+
+        Its main keys: ``state`` (see :meth:`state`); ``measurement`` (``theta_rad``,
+        ``theta_dot``, ``phi_rad``: the latest estimate from the tracker or the plant, None
+        before the first tick); ``setpoint`` (``theta_rad``, ``phi_rad``, ``ramp_s``,
+        ``warnings``); ``controller`` (``kind``, ``gains``, ``settings``, ``warnings``);
+        ``command`` (``u`` [N m], ``pressures_bar``, ``voltages_v``: what the board is told);
+        ``fault`` (the latched reason, or None) and ``faults`` (the last 20, with ``t``);
+        ``recording`` (the run being recorded, or None); ``timing`` (the loop's period error,
+        compute time and latency percentiles, ticks, overruns); ``profile``, ``tier``,
+        ``simulated``, ``estop_url``, ``version`` and ``commit``. docs/api.md lists the rest.
+        """
         return self._do(_Calls.status())
 
     def state(self) -> str:
-        """The safety state: ``IDLE``, ``ARMED``, ``RUNNING``, ``ESTOP`` or ``FAULT``."""
+        """The safety state: ``IDLE``, ``ARMED``, ``RUNNING``, ``ESTOP`` or ``FAULT``.
+
+        Only ``RUNNING`` actuates; in every other state the chambers are vented.
+        """
         return str(self.status()["state"])
 
     def arm(self) -> str:
-        """IDLE -> ARMED (RUNNING follows within a few ticks); returns the new state."""
+        """IDLE -> ARMED (RUNNING follows within a few ticks); returns the new state.
+
+        Needs the token. :class:`LabdAPIError` 409 from any state but IDLE (after an e-stop,
+        :meth:`reset_estop` first; after a fault, :meth:`disarm`). Follow it with
+        :meth:`wait_for_state` ``("RUNNING")``, or use :meth:`armed`.
+        """
         return self._do(_Calls.transition("/api/arm"))
 
     def disarm(self) -> str:
-        """Back to IDLE, chambers vented."""
+        """Back to IDLE, chambers vented; returns the new state (``"IDLE"``).
+
+        Needs the token; clears a FAULT too. 409 when already IDLE or latched in ESTOP.
+        """
         return self._do(_Calls.transition("/api/disarm"))
 
     def estop(self) -> str:
-        """E-stop: vent now and latch (needs no token)."""
+        """E-stop: vent now and latch ESTOP, from any state; returns ``"ESTOP"``.
+
+        Needs no token. Goes through the API; ``labd estop`` on the daemon's machine also has
+        the control process's own socket and port, which do not depend on the API.
+        """
         return self._do(_Calls.transition("/api/estop"))
 
     def reset_estop(self) -> str:
-        """ESTOP -> IDLE (arm again to actuate)."""
+        """Clear a latched e-stop: ESTOP -> IDLE; returns the new state (arm again to actuate).
+
+        Needs the token; 409 when the daemon is not in ESTOP.
+        """
         return self._do(_Calls.transition("/api/estop/reset"))
 
     @contextlib.contextmanager
@@ -377,15 +419,27 @@ class LabdClient:
     def set_setpoint(
         self, theta_rad: float, phi_rad: float | None = None, ramp_s: float | None = None
     ) -> dict[str, Any]:
-        """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
+        """Set the bending setpoint (``PUT /api/setpoint``); returns the one the daemon holds.
+
+        ``theta_rad``: the bending angle [rad], within the profile's safe envelope;
+        ``phi_rad``: the bending plane [rad] (None: unchanged); ``ramp_s``: reach it along a
+        ramp this long [s] (None or 0: at once). Needs the token. :class:`LabdAPIError` 422
+        names the field when a value is out of range or outside the envelope (nothing
+        changes). Warnings about a reachable but risky setpoint are in
+        ``status()["setpoint"]["warnings"]``.
+        """
         return self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
     def set_controller(self, kind: str, settings: Mapping[str, str] | None = None, /,
                        **gains: float) -> list[str]:
         """Switch to law ``kind`` with gains by the paper's names; returns stability warnings.
 
-        ``compact``: ``kv, kp, km, alpha, n, gamma``; ``energy_shaping``: ``kv, kp, km,
-        alpha, gamma``; ``pid``: ``Kp, Kv, Ki``; ``open_loop``: ``p1, p2, p3`` [bar].
+        ``compact`` (law (29)): ``kv, kp, km, alpha, n, gamma``; ``energy_shaping``
+        ((10)+(26), simulated plants only): ``kv, kp, km, alpha, gamma``; ``pid``: ``Kp, Kv,
+        Ki``; ``open_loop``: ``p0, p1, p2`` [bar] per chamber (a chamber left out is vented).
+        Needs the token; :class:`LabdAPIError` 422 names a missing or unknown gain or a value
+        out of range (nothing changes). The change applies between ticks; while RUNNING the
+        new law starts from the measured state.
         ``settings`` (positional): choices that are not gains, e.g.
         ``set_controller("compact", {"estimate_start": "zero"}, kv=1e-3, ...)`` (where xi
         starts: ``"bumpless"``, the default, or ``"zero"``).
@@ -399,6 +453,7 @@ class LabdClient:
 
         ``kind``: ``tip_force`` [N], ``tip_moment`` [N m], ``gravity`` [m/s^2] or ``none``,
         acting ``onset_s`` from now; ``extra`` (e.g. ``mounting="down"``) is passed on.
+        Needs the token. Returns the disturbance as the daemon set it.
         """
         return self._do(_Calls.disturbance(kind, value, onset_s, extra))
 
@@ -472,7 +527,12 @@ class LabdClient:
     # -- runs --------------------------------------------------------------------------------
 
     def start_run(self, note: str | None = None, **metadata: Any) -> dict[str, Any]:
-        """Start recording; ``metadata`` is free (JSON values). Returns the run."""
+        """Start recording a run; returns it (``id``, ``status``, ``started_at``, ...).
+
+        ``note``: a line for the run list; ``metadata``: free (JSON values, at most 64 KiB),
+        stored in the run's ``metadata.json``. Needs the token; 409 if a run is already
+        recording. Prefer :meth:`recording`, which stops it however the block ends.
+        """
         return self._do(_Calls.start_run(note, metadata))
 
     def stop_run(self, *, wait_for_figure_s: float | None = None) -> dict[str, Any]:
@@ -500,15 +560,22 @@ class LabdClient:
             run.update(self.stop_run())
 
     def runs(self) -> list[dict[str, Any]]:
-        """Every recorded run, as the daemon lists them (newest first)."""
+        """Every recorded run, as the daemon lists them (newest first).
+
+        Each: ``id``, ``status`` (``recording``, ``stopped``, ...), ``rows_written``,
+        ``note``, ``started_at``, ``files``.
+        """
         return self._do(_Calls.runs())
 
     def run(self, run_id: str) -> dict[str, Any]:
-        """One run: status, metadata, rows, files."""
+        """One run: status, metadata, rows, files; :class:`LabdAPIError` 404 if none has that id."""
         return self._do(_Calls.run(run_id))
 
     def file(self, run_id: str, name: str) -> bytes:
-        """A file of a run, as stored (``samples.csv``, ``events.jsonl``, ...)."""
+        """A file of a run, as stored (``samples.csv``, ``events.jsonl``, ``figures/...``).
+
+        ``name`` is one of the run's ``files``; 404 otherwise.
+        """
         return self._do(_Calls.file(run_id, name))
 
     def samples(self, run_id: str) -> list[dict[str, float]]:
@@ -540,7 +607,9 @@ class AsyncLabdClient:
     """The asyncio twin of :class:`LabdClient`: the same methods, awaited.
 
     ``wait_until_settled`` and ``wait_for_state`` follow the telemetry (every tick) instead of
-    polling. Use ``async with``, or await :meth:`close`.
+    polling. The arguments are :class:`LabdClient`'s (``transport`` an
+    ``httpx.AsyncBaseTransport``); so are the errors. Use ``async with``, or await
+    :meth:`close`.
     """
 
     def __init__(
@@ -567,36 +636,38 @@ class AsyncLabdClient:
         await self._http.aclose()
 
     async def __aenter__(self) -> Self:
+        """The client itself; leaving the block closes it."""
         return self
 
     async def __aexit__(
         self, kind: type[BaseException] | None, exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
+        """Close the connection pool."""
         await self.close()
 
     async def status(self) -> dict[str, Any]:
-        """``GET /api/status``."""
+        """``GET /api/status``: the daemon's status (keys as in :meth:`LabdClient.status`)."""
         return await self._do(_Calls.status())
 
     async def state(self) -> str:
-        """The safety state."""
+        """The safety state: ``IDLE``, ``ARMED``, ``RUNNING``, ``ESTOP`` or ``FAULT``."""
         return str((await self.status())["state"])
 
     async def arm(self) -> str:
-        """IDLE -> ARMED (RUNNING follows within a few ticks); returns the new state."""
+        """IDLE -> ARMED (RUNNING follows); returns the new state (see :meth:`LabdClient.arm`)."""
         return await self._do(_Calls.transition("/api/arm"))
 
     async def disarm(self) -> str:
-        """Back to IDLE, chambers vented."""
+        """Back to IDLE, chambers vented; returns the new state (clears a FAULT too)."""
         return await self._do(_Calls.transition("/api/disarm"))
 
     async def estop(self) -> str:
-        """E-stop: vent now and latch (needs no token)."""
+        """E-stop: vent now and latch ESTOP, from any state (needs no token)."""
         return await self._do(_Calls.transition("/api/estop"))
 
     async def reset_estop(self) -> str:
-        """ESTOP -> IDLE."""
+        """Clear a latched e-stop: ESTOP -> IDLE (arm again to actuate); needs the token."""
         return await self._do(_Calls.transition("/api/estop/reset"))
 
     @contextlib.asynccontextmanager
@@ -613,7 +684,7 @@ class AsyncLabdClient:
     async def set_setpoint(
         self, theta_rad: float, phi_rad: float | None = None, ramp_s: float | None = None
     ) -> dict[str, Any]:
-        """``PUT /api/setpoint``; returns the setpoint the daemon now holds."""
+        """Set the bending setpoint [rad]; returns it (see :meth:`LabdClient.set_setpoint`)."""
         return await self._do(_Calls.setpoint(theta_rad, phi_rad, ramp_s))
 
     async def set_controller(self, kind: str, settings: Mapping[str, str] | None = None, /,
@@ -693,7 +764,7 @@ class AsyncLabdClient:
             await asyncio.sleep(self.poll_s)
 
     async def start_run(self, note: str | None = None, **metadata: Any) -> dict[str, Any]:
-        """Start recording; returns the run."""
+        """Start recording a run; returns it (see :meth:`LabdClient.start_run`)."""
         return await self._do(_Calls.start_run(note, metadata))
 
     async def stop_run(self, *, wait_for_figure_s: float | None = None) -> dict[str, Any]:
@@ -714,7 +785,7 @@ class AsyncLabdClient:
             run.update(await self.stop_run())
 
     async def runs(self) -> list[dict[str, Any]]:
-        """Every recorded run, newest first."""
+        """Every recorded run, newest first (see :meth:`LabdClient.runs`)."""
         return await self._do(_Calls.runs())
 
     async def run(self, run_id: str) -> dict[str, Any]:
@@ -722,7 +793,7 @@ class AsyncLabdClient:
         return await self._do(_Calls.run(run_id))
 
     async def file(self, run_id: str, name: str) -> bytes:
-        """A file of a run, as stored."""
+        """A file of a run, as stored (one of the run's ``files``)."""
         return await self._do(_Calls.file(run_id, name))
 
     async def samples(self, run_id: str) -> list[dict[str, float]]:

@@ -411,7 +411,8 @@ def test_status_arm_disarm_estop_and_runs_on_the_command_line(
     assert len(err.strip().splitlines()) == 1
     code, _, err = labd("arm", token=None)
     assert code == 1 and "401" in err and lab.state() == "IDLE"
-    assert labd("estop", token=None)[:2] == (0, "ESTOP\n")
+    code, out, _ = labd("estop", token=None)
+    assert code == 0 and out.startswith(f"ESTOP: labd at {served.url} vented through ")
     assert lab.reset_estop() == "IDLE"
     run = lab.start_run(note="listed")
     lab.stop_run()

@@ -1,14 +1,22 @@
-"""The ``labd`` command line: one module per sub-command, each with ``register(subparsers)``."""
+"""The ``labd`` command line: one module per sub-command, each with ``register(subparsers)``.
+
+A command module imports only argparse-level things at its top; what a command runs (numpy,
+the emulators, the daemon, httpx) is imported by its handler, so ``labd --version`` and
+``labd status`` do not load the simulator (``benchmarks/cli_startup.py`` measures it).
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
+from typing import Any
 
 from labd.cli import (
     _emulate,
+    _estop,
     _export,
     _identify,
     _plot,
@@ -18,13 +26,28 @@ from labd.cli import (
     _serve,
     _simulate,
     _sweep,
+    _warm,
 )
-from labd.core import version_line
 
 _COMMANDS: tuple[ModuleType, ...] = (
     _serve, _simulate, _emulate, _probe_tracker, _probe_board, _plot, _sweep,
-    _identify, _export, _remote,
+    _identify, _export, _remote, _estop, _warm,
 )
+
+
+class _Version(argparse.Action):
+    """``--version``: the build's line, worked out (a git call) only when asked for."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print labd's version and commit, and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        from labd.core import version_line
+
+        print(version_line())
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="labd", description="Lab-control daemon for pneumatic soft continuum manipulators."
     )
-    parser.add_argument("--version", action="version", version=version_line())
+    parser.add_argument("--version", action=_Version)
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _COMMANDS:
         module.register(subparsers)
@@ -47,6 +70,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return handler(args)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader went away (labd status | head): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

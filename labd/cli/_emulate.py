@@ -7,10 +7,6 @@ import sys
 import threading
 from typing import Any
 
-from labd.core import ConfigError
-from labd.emulators import serve_bench
-from labd.profiles import load_profile
-
 
 def register(subparsers: Any) -> None:
     """Add the ``emulate`` sub-command."""
@@ -27,6 +23,10 @@ def register(subparsers: Any) -> None:
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    from labd.core import ConfigError
+    from labd.emulators import serve_bench
+    from labd.profiles import load_profile
+
     try:
         profile = load_profile(args.profile)
     except ConfigError as exc:

@@ -21,10 +21,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
-
 from labd.cli._plot import _resolve, default_data_dir
-from labd.daemon import RunNotFound, read_events, read_samples
 
 TICK_TOPIC = "/labd/tick"
 EVENT_TOPIC = "/labd/events"
@@ -49,7 +46,10 @@ FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
 def register(subparsers: Any) -> None:
     """Add the ``export`` sub-command."""
     export = subparsers.add_parser(
-        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures")
+        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures",
+        description="Writes a recorded run as one MCAP file, the format Foxglove opens: every "
+        "tick on /labd/tick, the events on /labd/events (faults and e-stops as errors), the "
+        "run's metadata and figures as attachments.")
     export.add_argument("run", help="run id (under the data folder) or a run folder's path")
     export.add_argument("--mcap", type=Path, required=True, metavar="FILE",
                         help="the MCAP file to write")
@@ -59,6 +59,8 @@ def register(subparsers: Any) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from labd.daemon import RunNotFound
+
     try:
         run_dir = _resolve(args.run, args.data_dir or default_data_dir())
         count = export_mcap(run_dir, args.mcap)
@@ -126,6 +128,10 @@ def _ns(seconds: float) -> int:
 
 def export_mcap(run_dir: Path, out: Path) -> int:
     """Write ``run_dir`` as MCAP to ``out``; returns the number of ticks written."""
+    from mcap.writer import CompressionType, Writer
+
+    from labd.daemon import read_events, read_samples
+
     metadata = json.loads((run_dir / "metadata.json").read_text())
     header, rows = read_samples(run_dir)
     events = read_events(run_dir)

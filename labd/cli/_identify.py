@@ -1,4 +1,4 @@
-"""``labd identify URL --stiffness K``: the paper's identification through a running daemon.
+"""``labd identify --stiffness K``: the paper's identification through a running daemon.
 
 Two recorded runs in the open-loop mode (controller kind ``open_loop``, pressures per chamber,
 which the daemon applies only while RUNNING and within the profile's limits): the statics
@@ -15,21 +15,25 @@ import json
 import math
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from labd.cli._identification import fit_statics, fit_steps
-from labd.client import LabdClient, LabdClientError
-from labd.core import ConfigError
-from labd.model import Chain
-from labd.profiles import load_profile
+from labd.cli._target import add_target_arguments, resolve
+
+if TYPE_CHECKING:
+    from labd.client import LabdClient
+    from labd.model import Chain
 
 
 def register(subparsers: Any) -> None:
     """Add the ``identify`` sub-command."""
     identify = subparsers.add_parser(
         "identify", help="identify moment_per_bar_n_m and the damping D0 through a daemon "
-        "(open-loop pressure steps, recorded as runs)")
-    identify.add_argument("url", help="the daemon, e.g. http://127.0.0.1:8000")
+        "(open-loop pressure steps, recorded as runs)",
+        description="Drives the daemon (from IDLE) through two recorded open-loop runs, the "
+        "statics and the steps, fits them, and prints moment_per_bar_n_m, the damping D0 and "
+        "a profile fragment as JSON; the law in use is restored and the daemon left IDLE.")
+    identify.add_argument("url", nargs="?", default=None, metavar="URL",
+                          help="the daemon, as --url (either form)")
     identify.add_argument("--stiffness", type=float, required=True, metavar="K",
                           help="joint stiffness k [N m/rad] (the statics give c/k only)")
     identify.add_argument("--joints", type=int, default=None,
@@ -51,7 +55,7 @@ def register(subparsers: Any) -> None:
     identify.add_argument("--regulator-lag", type=float, default=None, metavar="S",
                           help="the pressure regulators' time constant [s], if known "
                           "(default: fitted with the damping)")
-    identify.add_argument("--token", default=None, help="default: $LABD_TOKEN")
+    add_target_arguments(identify, url_dest="target_url")
     identify.set_defaults(handler=_identify)
 
 
@@ -81,21 +85,30 @@ def _identify(args: argparse.Namespace) -> int:
                 raise ValueError(f"--{name} must be positive")
         if args.regulator_lag is not None and args.regulator_lag < 0:
             raise ValueError("--regulator-lag must be >= 0")
+        if args.url is not None and args.target_url is not None and args.url != args.target_url:
+            raise ValueError(f"two daemons named: {args.url} and --url {args.target_url}")
     except ValueError as exc:
         print(f"labd identify: {exc}", file=sys.stderr)
         return 2
-    try:
-        with LabdClient(args.url, token=args.token, name="labd identify") as lab:
-            result = identify(lab, args, levels, chambers)
-    except (LabdClientError, TimeoutError, ValueError) as exc:
-        print(f"labd identify: {exc}", file=sys.stderr)
-        return 1
-    print(json.dumps(result, indent=2))
-    return 0
+    from labd.cli._remote import call
+
+    def run(lab: LabdClient) -> str:
+        try:
+            return json.dumps(identify(lab, args, levels, chambers), indent=2)
+        except ValueError as exc:
+            from labd.client import LabdClientError
+
+            raise LabdClientError(str(exc)) from exc
+
+    return call("labd identify", resolve(args.url or args.target_url, args.token), run)
 
 
 def _chain(args: argparse.Namespace, profile_name: str) -> Chain:
     """The steps' model: joints, length and mass as given, else the daemon's profile's."""
+    from labd.core import ConfigError
+    from labd.model import Chain
+    from labd.profiles import load_profile
+
     joints, length, mass = args.joints, args.length, args.mass
     if joints is None or length is None or mass is None:
         try:
@@ -111,6 +124,8 @@ def _chain(args: argparse.Namespace, profile_name: str) -> Chain:
 
 
 def _hold(lab: LabdClient, chambers: dict[int, float], seconds: float) -> None:
+    from labd.client import LabdClientError
+
     lab.set_controller("open_loop", **{f"p{i}": chambers.get(i, 0.0) for i in range(3)})
     time.sleep(seconds)  # the experiment's length, not synchronisation
     state = lab.state()
@@ -121,6 +136,9 @@ def _hold(lab: LabdClient, chambers: dict[int, float], seconds: float) -> None:
 def identify(lab: LabdClient, args: argparse.Namespace, levels: list[float],
              chambers: list[int]) -> dict[str, Any]:
     """Run both experiments, fit them, restore the law; the result as JSON-ready data."""
+    from labd.cli._identification import fit_statics, fit_steps
+    from labd.client import LabdClientError
+
     status = lab.status()
     if status["state"] != "IDLE":
         raise LabdClientError(f"labd is {status['state']}: identification starts from IDLE")

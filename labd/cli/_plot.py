@@ -8,14 +8,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from labd.daemon import EmptyRun, RunNotFound, RunRecorder, render_run_figures
-
 
 def register(subparsers: Any) -> None:
     """Add the ``plot`` sub-command."""
     plot = subparsers.add_parser(
-        "plot", help="draw a recorded run as PNG panels (rotation, input, estimate, pressures)"
-    )
+        "plot", help="draw a recorded run as PNG panels (rotation, input, estimate, pressures)",
+        description="Draws a recorded run (an id under the data folder, or a run folder) as "
+        "PNG panels laid out like the paper's figures, and prints the files' paths.")
     plot.add_argument("run", help="run id (under the data folder) or a run folder's path")
     plot.add_argument("--out", type=Path, default=None,
                       help="output folder (default: the run's figures/ folder)")
@@ -31,6 +30,8 @@ def default_data_dir() -> Path:
 
 
 def _plot(args: argparse.Namespace) -> int:
+    from labd.daemon import EmptyRun, RunNotFound, render_run_figures
+
     try:
         run_dir = _resolve(args.run, args.data_dir or default_data_dir())
         paths = render_run_figures(run_dir, args.out)
@@ -47,6 +48,8 @@ def _plot(args: argparse.Namespace) -> int:
 
 def _resolve(run: str, data_dir: Path) -> Path:
     """A run folder from an id or a path (a path wins when both could match)."""
+    from labd.daemon import RunNotFound, RunRecorder
+
     candidate = Path(run)
     if candidate.is_dir():
         return candidate

@@ -20,22 +20,14 @@ Works on the real board (``/dev/ttyACM0``), the firmware's host build and the em
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import sys
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from labd.cli._probe_common import add_probe_parser, non_negative_float, positive_float
-from labd.hardware import TransportError, open_transport
-from labd.hardware.board import (
-    FULL_SCALE_MV,
-    BoardDriver,
-    BoardError,
-    Fault,
-    FaultReport,
-    Status,
-    volts,
-)
+
+if TYPE_CHECKING:
+    from labd.hardware.board import Fault, FaultReport, Status
 
 _SUBCOMMAND = "probe-board"
 
@@ -62,6 +54,11 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
     """Run the probe; returns the exit code (0 ok, 1 board fault, board or port error)."""
+    import asyncio
+
+    from labd.hardware import TransportError
+    from labd.hardware.board import BoardError
+
     out = out or sys.stdout
     err = err or sys.stderr
     if 2 / args.rate > args.watchdog:
@@ -81,6 +78,11 @@ async def probe(url: str, *, volts_v: tuple[float, float, float] | None, seconds
                 watchdog_s: float, rate_hz: float, status_period_s: float, baud: int,
                 out: TextIO) -> int:
     """Connect, run for ``seconds`` (0: forever), vent; returns the exit code."""
+    import asyncio
+
+    from labd.hardware import open_transport
+    from labd.hardware.board import BoardDriver
+
     transport = await open_transport(url, baudrate=baud)
     driver = BoardDriver(transport, watchdog_timeout_s=watchdog_s)
     loop = asyncio.get_running_loop()
@@ -112,6 +114,8 @@ async def probe(url: str, *, volts_v: tuple[float, float, float] | None, seconds
 
 def status_record(status: Status, t: float, latency_s: float | None) -> dict[str, Any]:
     """Build the JSON object of one STATUS report."""
+    from labd.hardware.board import volts
+
     return {
         "t": round(t, 4),
         "state": status.state.name,
@@ -139,6 +143,8 @@ def fault_record(report: FaultReport, t: float) -> dict[str, Any]:
 
 
 def _fault_names(faults: Fault) -> list[str]:
+    from labd.hardware.board import Fault
+
     return [f.name for f in Fault if f and f in faults and f.name is not None]
 
 
@@ -148,6 +154,8 @@ def _emit(out: TextIO, record: dict[str, Any]) -> None:
 
 
 def _three_volts(text: str) -> tuple[float, float, float]:
+    from labd.hardware.board import FULL_SCALE_MV
+
     try:
         values = [float(part) for part in text.split(",")]
     except ValueError:

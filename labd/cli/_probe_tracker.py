@@ -16,24 +16,15 @@ exit code is 1 for a tracker or port error, 2 for bad arguments (argparse).
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import sys
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from labd.cli._probe_common import add_probe_parser, non_negative_int, positive_float
-from labd.hardware import (
-    AuroraDriver,
-    AuroraError,
-    AuroraSettings,
-    HandleStatus,
-    HandleTransform,
-    PortStatus,
-    TrackerSample,
-    TransportError,
-    open_transport,
-)
-from labd.model import BaseFrame, bending_angles, register_base_frame
+
+if TYPE_CHECKING:
+    from labd.hardware import AuroraSettings, HandleTransform, TrackerSample
+    from labd.model import BaseFrame
 
 _SUBCOMMAND = "probe-tracker"
 
@@ -79,16 +70,20 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--reset-timeout",
         type=positive_float,
-        default=AuroraSettings.reset_timeout_s,
+        default=None,
         metavar="S",
         help="longest wait for the tracker to come back from a serial break "
-        f"(default {AuroraSettings.reset_timeout_s:g}: the Guide's worst case)",
+        "(default: the Guide's worst case, AuroraSettings.reset_timeout_s)",
     )
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
     """Run the probe; returns the exit code (0 ok, 1 tracker or port error)."""
+    import asyncio
+
+    from labd.hardware import AuroraError, AuroraSettings, TransportError
+
     out = out or sys.stdout
     err = err or sys.stderr
     try:
@@ -99,7 +94,8 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
                 settings=AuroraSettings(
                     baudrate=args.baud,
                     reply_format=args.reply_format,
-                    reset_timeout_s=args.reset_timeout,
+                    reset_timeout_s=(AuroraSettings.reset_timeout_s
+                                     if args.reset_timeout is None else args.reset_timeout),
                 ),
                 register=args.register,
                 timeout_s=args.timeout,
@@ -127,6 +123,8 @@ async def probe(
 
     Slow steps of start-up are announced on ``err`` as they begin.
     """
+    from labd.hardware import AuroraDriver, open_transport
+    from labd.model import register_base_frame
 
     def announce(activity: str | None) -> None:
         if activity is not None and err is not None:
@@ -154,6 +152,9 @@ def frame_record(
     sample: TrackerSample, handle: HandleTransform, base: BaseFrame | None = None
 ) -> dict[str, Any]:
     """Build the JSON object of one handle in one sample."""
+    from labd.hardware import HandleStatus, PortStatus
+    from labd.model import bending_angles
+
     record: dict[str, Any] = {
         "frame": handle.frame if handle.frame is not None else sample.frame,
         "handle": handle.handle,

@@ -1,25 +1,23 @@
-"""``labd serve``: the daemon, as a control process and an API process; ``labd estop``.
-
-``labd estop`` needs no web server: it speaks to the control process's own socket.
-"""
+"""``labd serve``: the daemon, as a control process and an API process."""
 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import os
 import sys
-import time
-from pathlib import Path
 from typing import Any
 
 from labd.core import ConfigError
 
 
 def register(subparsers: Any) -> None:
-    """Add the ``serve`` and ``estop`` sub-commands."""
+    """Add the ``serve`` sub-command."""
     serve = subparsers.add_parser(
-        "serve", help="run the control daemon (REST, WebSocket, dashboard, 3D view)")
+        "serve", help="run the control daemon (REST, WebSocket, dashboard, 3D view)",
+        description="Runs the daemon for a hardware profile (default: the simulated plant) as "
+        "two processes, the control loop and the API (REST, WebSocket telemetry, dashboard, "
+        "3D view), until Ctrl-C. Prints where the dashboard, the API docs and the e-stop are, "
+        "and leaves its address and token for this user's labd commands. Process settings "
+        "come from LABD_* variables (LABD_TOKEN, LABD_DATA_DIR, ...).")
     serve.add_argument("--profile", default="sim",
                        help="hardware profile name or TOML path (default: sim)")
     serve.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
@@ -41,18 +39,6 @@ def register(subparsers: Any) -> None:
                        "leave the machine's idle states alone")
     serve.set_defaults(handler=_serve)
 
-    estop = subparsers.add_parser(
-        "estop", help="e-stop: vent now and latch (no token); prints the new state",
-        description="Vents the chambers and latches ESTOP. By default straight through the "
-        "control process's socket (no HTTP: works when the web side is wedged or gone); with "
-        "--url (or $LABD_URL) through the daemon's HTTP API, from any machine that reaches "
-        "it. Reset from the dashboard or POST /api/estop/reset.")
-    estop.add_argument("--data-dir", type=Path, default=None,
-                       help="the daemon's data folder (default LABD_DATA_DIR or ./data)")
-    estop.add_argument("--url", default=None, help="e-stop over HTTP at this daemon instead")
-    estop.add_argument("--token", default=None, help="ignored: the e-stop needs none")
-    estop.set_defaults(handler=_estop, remote="estop")
-
 
 def _serve(args: argparse.Namespace) -> int:
     from labd.daemon import Settings
@@ -71,28 +57,7 @@ def _serve(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"labd serve: {exc}", file=sys.stderr)
         return 2
+    import asyncio
+
     return asyncio.run(supervise(settings, settings.profile))
 
-
-def _estop(args: argparse.Namespace) -> int:
-    if args.url or os.environ.get("LABD_URL"):
-        from labd.cli._remote import remote_estop
-
-        return remote_estop(args.url or os.environ["LABD_URL"])
-    from labd.daemon._control import control_socket_path, send_estop
-
-    data_dir = args.data_dir or Path(os.environ.get("LABD_DATA_DIR", "") or Path.cwd() / "data")
-    path = control_socket_path(data_dir)
-    started = time.perf_counter()
-    try:
-        reply = send_estop(path, client=f"labd estop (pid {os.getpid()})")
-    except OSError as exc:
-        print(f"labd estop: no labd control process answers on {path} ({exc}); "
-              "is labd serve running with this data folder?", file=sys.stderr)
-        return 1
-    if not reply.get("ok"):
-        print(f"labd estop: refused: {reply.get('error')}", file=sys.stderr)
-        return 1
-    elapsed_ms = 1e3 * (time.perf_counter() - started)
-    print(f"labd estop: {reply['result']['state']} ({elapsed_ms:.1f} ms)")
-    return 0

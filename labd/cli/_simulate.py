@@ -9,29 +9,36 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import ConfigError, shipped_data_dir
-from labd.scenarios import (
-    format_table,
-    load_scenario,
-    paper_scenarios_dir,
-    reproduce,
-    run_scenario,
-    write_outputs,
-)
+
+#: Where ``labd reproduce`` writes without ``--out`` (in the current folder), and with
+#: ``--experiments``.
+DEFAULT_OUT = Path("labd-reproduce")
+DEFAULT_EXPERIMENTS_OUT = Path("labd-reproduce-experiments")
+#: Where the docs explain the table and its known disagreements.
+DOCS_PAGE = "docs/reproduction.md"
 
 
 def register(subparsers: Any) -> None:
     """Add the ``simulate`` and ``reproduce`` sub-commands."""
     simulate = subparsers.add_parser(
-        "simulate", help="run one scenario file offline, as fast as the machine allows"
-    )
+        "simulate", help="run one scenario file offline, as fast as the machine allows",
+        description="Runs one scenario file (plant, law, setpoint, disturbance) offline, as "
+        "fast as the machine allows, writes DIR/trajectory.csv, DIR/summary.json and "
+        "DIR/panels.png, and prints the summary's main numbers as JSON.")
     simulate.add_argument("scenario", type=Path, help="scenario TOML file")
     simulate.add_argument("--out", type=Path, required=True, help="output folder")
     simulate.set_defaults(handler=_simulate)
     again = subparsers.add_parser(
         "reproduce", help="run one scenario per panel of the paper's simulation figures "
-        "(--experiments: its Section 4.2 experiments on the sim bench)"
-    )
-    again.add_argument("--out", type=Path, default=None, help="also write each run's outputs")
+        "(--experiments: its Section 4.2 experiments on the sim bench)",
+        description="Runs one scenario per panel of the paper's simulation figures (or, with "
+        "--experiments, its Section 4.2 experiments through the daemon's loop on the sim "
+        "profile), writes each run's figures and data under --out, prints a table of every "
+        f"quantity against the paper's and exits 1 if one disagrees. {DOCS_PAGE} in the docs "
+        "explains the table.")
+    again.add_argument("--out", type=Path, default=None,
+                       help=f"folder for the figures and data (default ./{DEFAULT_OUT}, with "
+                       f"--experiments ./{DEFAULT_EXPERIMENTS_OUT})")
     experiments = shipped_data_dir("scenarios/experiments")
     again.add_argument("--experiments", action="store_true",
                        help="the paper's experiments (Figs. 8-12, C2, C3) through the daemon's "
@@ -39,13 +46,16 @@ def register(subparsers: Any) -> None:
     again.add_argument("--only", nargs="+", default=None, metavar="NAME",
                        help="with --experiments: only these experiments (and their references)")
     again.add_argument("--scenarios", type=Path, default=None,
-                       help=f"scenario folder (default {paper_scenarios_dir()}; with "
+                       help="scenario folder (default: the paper's, "
+                       f"{shipped_data_dir('scenarios/paper')}; with "
                        "--experiments, the experiment folder)")
     again.add_argument("--workers", type=int, default=2, help="parallel simulations")
     again.set_defaults(handler=_reproduce)
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from labd.scenarios import load_scenario, run_scenario, write_outputs
+
     try:
         scenario = load_scenario(args.scenario)
     except ConfigError as exc:
@@ -73,7 +83,9 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
+    if args.out is None:
+        args.out = DEFAULT_EXPERIMENTS_OUT if args.experiments else DEFAULT_OUT
+    if args.out.exists() and not args.out.is_dir():
         print(f"labd reproduce: --out {args.out} is a file; name a folder", file=sys.stderr)
         return 2
     if args.experiments:
@@ -81,6 +93,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.only is not None:
         print("labd reproduce: --only needs --experiments", file=sys.stderr)
         return 2
+    from labd.scenarios import format_table, reproduce
+
     try:
         rows = reproduce(args.scenarios, args.out, workers=args.workers)
     except (ConfigError, FileNotFoundError) as exc:
@@ -93,6 +107,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(f"{name}: the solver gave up {note}; its claims count as failures")
     failed = [r for r in rows if not r.agrees]
     print(f"\n{len(rows) - len(failed)} of {len(rows)} reported quantities agree with the paper")
+    print(f"figures and data in {args.out.absolute()}; the table is explained in the docs "
+          f"({DOCS_PAGE})")
     return 1 if failed else 0
 
 
@@ -110,9 +126,11 @@ def _reproduce_experiments(args: argparse.Namespace) -> int:
     failed = [r for r in rows if not r.ok]
     known = [r for r in rows if r.known and r.ok]
     print(f"\n{sum(r.agrees and not r.known for r in rows)} of {len(rows)} reported quantities "
-          f"agree with the paper; {len(known)} known disagreement(s), explained in README")
+          f"agree with the paper; {len(known)} known disagreement(s), explained in the docs "
+          f"({DOCS_PAGE})")
     for row in rows:
         if row.known:
             print(f"{row.experiment}: {row.quantity}: {row.known}"
                   + ("; it now agrees: the note is stale" if row.agrees else ""))
+    print(f"figures and runs in {args.out.absolute()}")
     return 1 if failed else 0

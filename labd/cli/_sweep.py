@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from labd.core import ConfigError
-from labd.sweep import SweepSpec, parse_set, run_sweep, write_map
 
 
 def register(subparsers: Any) -> None:
@@ -53,6 +52,8 @@ _INTERRUPTED = "labd sweep: interrupted; the finished rows are kept, --resume co
 
 
 def _run(args: argparse.Namespace) -> int:
+    from labd.sweep import SweepSpec, parse_set, run_sweep, write_map
+
     try:
         if not args.sets:
             raise ConfigError("--set", "", "give at least one --set KEY=V1,V2,...")

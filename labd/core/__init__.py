@@ -1,4 +1,10 @@
-"""Value types and the error tree shared by every layer."""
+"""Value types and the error tree shared by every layer.
+
+``Measurement`` and ``Reference`` load on first use (PEP 562): they need numpy, which
+``labd --version`` and the client commands, importing this package, do not.
+"""
+
+from typing import TYPE_CHECKING, Any
 
 from labd.core._build import build_commit, build_info, version_line
 from labd.core._errors import (
@@ -18,13 +24,24 @@ from labd.core._realtime import (
     unlock_memory,
 )
 from labd.core._resources import SHIPPED_DATA, shipped_data_dir
-from labd.core._types import Measurement, Reference
+from labd.core._runtime import (
+    LocalDaemon,
+    control_socket_path,
+    local_daemons,
+    publish_local_daemon,
+    runtime_dir,
+    withdraw_local_daemon,
+)
+
+if TYPE_CHECKING:
+    from labd.core._types import Measurement, Reference
 
 __all__ = [
     "LOOP_PRIORITY",
     "SHIPPED_DATA",
     "ConfigError",
     "LabdError",
+    "LocalDaemon",
     "Measurement",
     "MeasurementError",
     "ProfileError",
@@ -33,13 +50,28 @@ __all__ = [
     "WakeupLatency",
     "build_commit",
     "build_info",
+    "control_socket_path",
     "host_of",
     "is_loopback",
+    "local_daemons",
     "lock_memory",
     "normal_thread_priority",
+    "publish_local_daemon",
     "raise_thread_priority",
+    "runtime_dir",
     "same_origin_refusal",
     "shipped_data_dir",
     "unlock_memory",
     "version_line",
+    "withdraw_local_daemon",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("Measurement", "Reference"):
+        from labd.core import _types
+
+        value = getattr(_types, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'labd.core' has no attribute {name!r}")

@@ -37,7 +37,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, TextIO
 
-from labd.core import LabdError
+from labd.core import LabdError, publish_local_daemon, withdraw_local_daemon
 from labd.daemon._settings import Settings
 from labd.profiles import load_profile
 
@@ -375,6 +375,14 @@ async def supervise(settings: Settings, profile_source: str) -> int:
     control_info, api_info = (attempt.result() for attempt in starting)
     assert isinstance(control_info, dict) and isinstance(api_info, dict)
     _banner(settings, profile.name, profile.tier, control_info, api_info)
+
+    def publish(door: int | None) -> str:  # where labd's commands of this user find us
+        return publish_local_daemon(
+            url=_url(settings.host, settings.port), control_socket=socket_path,
+            estop_url=f"{_url(settings.host, door)}/api/estop" if door else None,
+            data_dir=settings.data_dir, profile=profile_source, token=settings.token)
+
+    print(f"labd serve: {publish(control_info.get('estop_port'))}", flush=True)
     restarts: deque[float] = deque()
     code = 0
     while not stop.is_set():
@@ -407,6 +415,7 @@ async def supervise(settings: Settings, profile_source: str) -> int:
                     f"control process ended unexpectedly ({what}) at {stamp}; restarted into "
                     "IDLE (the board's watchdog vented)")})
                 door = (await control.start()).get("estop_port")
+                publish(door)
                 if door:  # a free port unless --estop-port: it may have changed
                     print("labd serve: the e-stop port is now "
                           f"{_url(settings.host, door)}/api/estop", flush=True)
@@ -420,6 +429,7 @@ async def supervise(settings: Settings, profile_source: str) -> int:
             print(f"labd serve: cannot restart: {exc}", file=sys.stderr, flush=True)
             code = 1
             break
+    withdraw_local_daemon()
     await api.stop()
     await control.stop()
     return code

@@ -66,7 +66,8 @@ def test_a_known_disagreement_that_agrees_is_stale_and_fails(tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]
                                                             ) -> None:
     (tmp_path / "short.toml").write_text(SHORT + 'known_disagreement = "it does not"\n')
-    code = main(["reproduce", "--experiments", "--scenarios", str(tmp_path), "--workers", "1"])
+    code = main(["reproduce", "--experiments", "--scenarios", str(tmp_path), "--workers", "1",
+                 "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert code == 1
     assert "STALE" in out and "the note is stale" in out

@@ -93,7 +93,8 @@ def test_a_diverging_run_stops_writes_what_it_has_and_exits_non_zero(
 def test_reproduce_counts_a_diverged_run_as_a_failure(tmp_path, capsys) -> None:
     text = scenario_text(2.0).replace("Kp = 0.2", "Kp = -50")
     write(tmp_path, text, "unstable.toml")
-    assert main(["reproduce", "--scenarios", str(tmp_path), "--workers", "1"]) == 1
+    assert main(["reproduce", "--scenarios", str(tmp_path), "--workers", "1",
+                 "--out", str(tmp_path / "out")]) == 1
     out = capsys.readouterr().out
     assert "unstable: diverged at t =" in out
     assert "0 of 2 reported quantities agree" in out

@@ -88,5 +88,22 @@ def test_reproduce_reports_a_disagreement(tmp_path, capsys) -> None:
     text = FIG2_PID.read_text().replace("value = 8.7", "value = 30.0").replace(
         'says = "8.7 %"', 'says = "30 %"')
     (tmp_path / "wrong.toml").write_text(text)
-    assert main(["reproduce", "--scenarios", str(tmp_path), "--workers", "1"]) == 1
+    assert main(["reproduce", "--scenarios", str(tmp_path), "--workers", "1",
+                 "--out", str(tmp_path / "out")]) == 1
     assert "NO" in capsys.readouterr().out
+
+
+def test_reproduce_writes_its_figures_to_a_folder_it_names(tmp_path, monkeypatch,
+                                                           capsys) -> None:
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    (scenarios / "short.toml").write_text(good_text())
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    main(["reproduce", "--scenarios", str(scenarios), "--workers", "1"])
+    out = capsys.readouterr().out
+    folder = here / "labd-reproduce"
+    assert (folder / "short" / "panels.png").is_file()
+    assert f"figures and data in {folder}" in out
+    assert "README" not in out and "docs/reproduction.md" in out

@@ -135,7 +135,8 @@ def test_reproduce_counts_a_solver_failure_as_a_failure(tmp_path, monkeypatch, c
     scenarios.mkdir()
     stalling_scenario(scenarios, monkeypatch)
     # One worker process is forked from this one, so it sees the starved budgets too.
-    assert main(["reproduce", "--scenarios", str(scenarios), "--workers", "1"]) == 1
+    assert main(["reproduce", "--scenarios", str(scenarios), "--workers", "1",
+                 "--out", str(tmp_path / "out")]) == 1
     out = capsys.readouterr().out
     assert "starved: the solver gave up at t =" in out and "starved: diverged" not in out
     assert "0 of 2 reported quantities agree" in out

@@ -1,0 +1,110 @@
+"""How long `labd` commands take from the shell, start to exit, and what they import.
+
+Run by hand:  .venv/bin/python benchmarks/cli_startup.py [--repeat 15] [--out FILE]
+Times each command as a user's shell runs it (a new process of the installed `labd` script,
+wall clock to exit) `--repeat` times after one unmeasured run: `labd --version`, `labd --help`,
+`labd status` and `labd estop` against a `labd serve --profile sim` this script starts (the
+e-stop is reset between runs), and `python -c pass` for the interpreter's own share. Reports
+median, p90 and max per command, and the number of modules `-X importtime` saw each import,
+and writes them as JSON (default benchmarks/results/cli_startup.json). Target: `labd --version`
+and `labd status` under 0.3 s median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+from _serve import TOKEN, start_serve, wait_ready
+
+LABD = Path(sys.executable).with_name("labd")
+RESULTS = Path(__file__).resolve().parent / "results" / "cli_startup.json"
+TARGET_S = 0.3
+
+
+def _timed(command: list[str], env: dict[str, str]) -> float:
+    started = time.perf_counter()
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
+    elapsed = time.perf_counter() - started
+    if result.returncode != 0:
+        raise SystemExit(f"{' '.join(command)} failed ({result.returncode}): {result.stderr}")
+    return elapsed
+
+
+def _imports(command: list[str], env: dict[str, str]) -> int:
+    """How many modules ``command`` imports (lines of ``-X importtime``)."""
+    script = command[0] == str(LABD)
+    argv = ([sys.executable, "-X", "importtime", "-m", "labd", *command[1:]] if script
+            else [*command[:1], "-X", "importtime", *command[1:]])
+    result = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=60)
+    return sum(1 for line in result.stderr.splitlines() if line.startswith("import time:")) - 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeat", type=int, default=15)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    proc, url, data = start_serve("sim")
+    runtime = tempfile.mkdtemp(prefix="labd-bench-runtime-")
+    # The command's own environment: where the daemon is, as a user would have it.
+    env = dict(os.environ, LABD_URL=url, LABD_TOKEN=TOKEN, LABD_DATA_DIR=str(data),
+               LABD_RUNTIME_DIR=runtime)
+    try:
+        async def ready() -> None:
+            async with httpx.AsyncClient(base_url=url) as http:
+                await wait_ready(http, 120.0)
+        asyncio.run(ready())
+        commands = {
+            "python -c pass": [sys.executable, "-c", "pass"],
+            "labd --version": [str(LABD), "--version"],
+            "labd --help": [str(LABD), "--help"],
+            "labd status": [str(LABD), "status"],
+            "labd estop": [str(LABD), "estop"],
+        }
+        report: dict[str, dict[str, float | int]] = {}
+        for name, command in commands.items():
+            times = []
+            for i in range(args.repeat + 1):
+                elapsed = _timed(command, env)
+                if name == "labd estop":
+                    httpx.post(f"{url}/api/estop/reset",
+                               headers={"Authorization": f"Bearer {TOKEN}"}).raise_for_status()
+                if i:  # the first run warms the page cache and the bytecode
+                    times.append(elapsed)
+            times.sort()
+            report[name] = {"median_s": statistics.median(times),
+                            "p90_s": times[int(0.9 * (len(times) - 1))], "max_s": times[-1],
+                            "modules_imported": _imports(command, env)}
+            print(f"{name:16} median {report[name]['median_s']:.3f} s  "
+                  f"p90 {report[name]['p90_s']:.3f} s  max {report[name]['max_s']:.3f} s  "
+                  f"{report[name]['modules_imported']} modules")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    result = {
+        "benchmark": "cli_startup",
+        "repeat": args.repeat,
+        "target_s": TARGET_S,
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+        "commands": report,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""Which daemon a client command talks to, and with which token: said once for every command.
+
+The daemon: ``--url``, else ``$LABD_URL``, else this user's newest running ``labd serve`` (its
+runtime file, see :mod:`labd.core._runtime`), else http://127.0.0.1:8000. The token:
+``--token``, else ``$LABD_TOKEN``, else the one that daemon left in its runtime file (readable
+by its own user only). A refusal for the token says which of these was used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass
+from urllib.parse import urlsplit
+
+from labd.core import LocalDaemon, local_daemons, runtime_dir
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+_LOOPBACK = {"127.0.0.1", "localhost", "::1", "0.0.0.0", "::"}
+
+
+@dataclass(frozen=True)
+class Target:
+    """A daemon's URL and the token for it, each with where it came from (for messages)."""
+
+    url: str
+    url_from: str
+    token: str
+    token_from: str
+
+    def token_advice(self) -> str:
+        """What a 401 adds: which token was sent, and where a right one comes from."""
+        if not self.token:
+            return (f"no token was sent: give --token or set LABD_TOKEN (labd serve prints "
+                    f"its token at start unless LABD_TOKEN was set), or run this as the user "
+                    f"who started labd serve on this machine (it leaves the token in "
+                    f"{runtime_dir()})")
+        return (f"the token sent came from {self.token_from}; the daemon at {self.url} takes "
+                "the LABD_TOKEN it was started with, or the one it printed at start")
+
+
+def add_target_arguments(command: argparse.ArgumentParser, url_dest: str = "url") -> None:
+    """``--url`` (stored as ``url_dest``) and ``--token``."""
+    command.add_argument("--url", dest=url_dest, default=None,
+                         help="the daemon (default: $LABD_URL, else this user's running labd "
+                         f"serve, else {DEFAULT_URL})")
+    command.add_argument("--token", default=None,
+                         help="bearer token for writes (default: $LABD_TOKEN, else the one "
+                         "the daemon left for its own user)")
+
+
+def _address(url: str) -> tuple[str, str, int | None]:
+    parts = urlsplit(url if "://" in url else f"http://{url}")
+    host = (parts.hostname or "").lower()
+    try:
+        port = parts.port or (443 if parts.scheme == "https" else 80)
+    except ValueError:
+        port = None
+    return parts.scheme, "loopback" if host in _LOOPBACK else host, port
+
+
+def same_daemon(url: str, other: str) -> bool:
+    """Whether two URLs name the same daemon (loopback spellings count as one)."""
+    return _address(url) == _address(other)
+
+
+def resolve(url: str | None, token: str | None) -> Target:
+    """The daemon and token for a command given ``--url`` and ``--token`` (None if absent)."""
+    daemons = local_daemons()
+    if url:
+        chosen, url_from = url, "--url"
+    elif os.environ.get("LABD_URL"):
+        chosen, url_from = os.environ["LABD_URL"], "$LABD_URL"
+    elif daemons:
+        chosen, url_from = daemons[0].url, f"labd serve's runtime file {daemons[0].path}"
+    else:
+        chosen, url_from = DEFAULT_URL, "the default"
+    if token is not None:
+        return Target(chosen, url_from, token, "--token")
+    if os.environ.get("LABD_TOKEN"):
+        return Target(chosen, url_from, os.environ["LABD_TOKEN"], "$LABD_TOKEN")
+    local = find_local(chosen, daemons)
+    if local is not None and local.token:
+        return Target(chosen, url_from, local.token, f"labd serve's runtime file {local.path}")
+    return Target(chosen, url_from, "", "nowhere")
+
+
+def find_local(url: str, daemons: list[LocalDaemon] | None = None) -> LocalDaemon | None:
+    """The running daemon of this user at ``url``, if one is."""
+    for daemon in local_daemons() if daemons is None else daemons:
+        if same_daemon(daemon.url, url):
+            return daemon
+    return None
