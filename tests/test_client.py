@@ -396,7 +396,7 @@ def _labd(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, *
 
 def test_status_arm_disarm_estop_and_runs_on_the_command_line(
     served: Served, lab: LabdClient, capsys: pytest.CaptureFixture[str],
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
 ) -> None:
     def labd(*args: str, token: str | None = TOKEN, url: str = served.url) -> tuple[int, str, str]:
         return _labd(capsys, monkeypatch, *args, url=url, token=token)
@@ -409,8 +409,11 @@ def test_status_arm_disarm_estop_and_runs_on_the_command_line(
     code, out, err = labd("disarm")
     assert code == 1 and out == "" and err.startswith("labd disarm: 409 ") and "IDLE" in err
     assert len(err.strip().splitlines()) == 1
+    nobody = tmp_path / "runtime"  # no runtime file of labd serve: no token to be found
+    nobody.mkdir(mode=0o700)
+    monkeypatch.setenv("LABD_RUNTIME_DIR", str(nobody))
     code, _, err = labd("arm", token=None)
-    assert code == 1 and "401" in err and lab.state() == "IDLE"
+    assert code == 1 and "401" in err and "no token was sent" in err and lab.state() == "IDLE"
     code, out, _ = labd("estop", token=None)
     assert code == 0 and out.startswith(f"ESTOP: labd at {served.url} vented through ")
     assert lab.reset_estop() == "IDLE"

@@ -128,15 +128,17 @@ def _targets(args: argparse.Namespace) -> list[tuple[str, list[_Path]]]:
                 or Path(d.data_dir) == args.data_dir.absolute()]
         paths = _paths_of(mine[0]) if mine else [
             _Path(f"the control socket {socket_path}", _socket_vent(socket_path))]
-        return [(f"the labd of {args.data_dir}", paths)]
+        return [(f"the data folder {args.data_dir}", paths)]
     if daemons:
         return [(f"labd {d.profile} at {d.url} (pid {d.pid})", _paths_of(d)) for d in daemons]
     from labd.cli._plot import default_data_dir
 
-    socket_path = str(control_socket_path(default_data_dir()))
+    data_dir = default_data_dir()
+    socket_path = str(control_socket_path(data_dir))
     api = _api_estop_url(DEFAULT_URL)
-    return [("labd", [_Path(f"the control socket {socket_path}", _socket_vent(socket_path)),
-                      _Path(f"the API {api}", _http_vent(api))])]
+    return [(f"the data folder {data_dir} or {DEFAULT_URL}",
+             [_Path(f"the control socket {socket_path}", _socket_vent(socket_path)),
+              _Path(f"the API {api}", _http_vent(api))])]
 
 
 def _estop(args: argparse.Namespace) -> int:
@@ -165,6 +167,6 @@ def _estop(args: argparse.Namespace) -> int:
             break
         else:
             code = 1
-            print(f"labd estop: NOT VENTED: nothing of {name} answered: "
-                  + "; ".join(failures), file=sys.stderr)
+            print(f"labd estop: NOT VENTED: no labd control process or API answered for {name} "
+                  f"({'; '.join(failures)}); is labd serve running?", file=sys.stderr)
     return code
