@@ -49,9 +49,6 @@ from typing import Any, Generic, Self, TypeVar
 from urllib.parse import quote, urlsplit, urlunsplit
 
 import httpx
-import websockets.asyncio.client
-import websockets.exceptions
-import websockets.sync.client
 
 from labd.core import LabdError
 
@@ -495,6 +492,9 @@ class LabdClient:
         A generator over ``/ws/telemetry``: break out of the loop to unsubscribe. A client
         that reads slower than the loop loses the oldest snapshots (the ``tick`` field shows it).
         """
+        import websockets.exceptions  # here: only telemetry pays for loading it
+        import websockets.sync.client
+
         url = _telemetry_url(self._http.base_url, every)
         try:
             connection = websockets.sync.client.connect(
@@ -703,6 +703,9 @@ class AsyncLabdClient:
 
         Break out of the loop to unsubscribe. A reader slower than the loop loses the oldest.
         """
+        import websockets.asyncio.client  # here: only telemetry pays for loading it
+        import websockets.exceptions
+
         url = _telemetry_url(self._http.base_url, every)
         try:
             connection = await websockets.asyncio.client.connect(

@@ -80,6 +80,9 @@ def _remote(args: argparse.Namespace) -> int:
 
 def call(command: str, target: Target, request: Callable[[LabdClient], str]) -> int:
     """Run ``request`` against the target daemon; its text on stdout, a refusal in one line."""
+    # httpx's package loads its own command line (click, rich: most of this command's start)
+    # whenever those are installed; this process never runs it.
+    sys.modules.setdefault("httpx._main", None)  # type: ignore[arg-type]
     from labd.client import LabdAPIError, LabdAuthError, LabdClient, LabdClientError
 
     try:
