@@ -83,7 +83,13 @@ def call(command: str, target: Target, request: Callable[[LabdClient], str]) -> 
     # httpx's package loads its own command line (click, rich: most of this command's start)
     # whenever those are installed; this process never runs it.
     sys.modules.setdefault("httpx._main", None)  # type: ignore[arg-type]
-    from labd.client import LabdAPIError, LabdAuthError, LabdClient, LabdClientError
+    from labd.client import (
+        LabdAPIError,
+        LabdAuthError,
+        LabdClient,
+        LabdClientError,
+        LabdConnectionError,
+    )
 
     try:
         with LabdClient(target.url, token=target.token, name=command) as lab:
@@ -92,6 +98,8 @@ def call(command: str, target: Target, request: Callable[[LabdClient], str]) -> 
         detail = f"{exc.status_code} {exc.message}" if isinstance(exc, LabdAPIError) else exc
         if isinstance(exc, LabdAuthError):
             detail = f"{detail} ({target.token_advice()})"
+        elif isinstance(exc, LabdConnectionError):
+            detail = f"{detail} (the address came from {target.url_from})"
         print(f"{command}: {detail}", file=sys.stderr)
         return 1
     if text:

@@ -74,7 +74,7 @@ def resolve(url: str | None, token: str | None) -> Target:
     elif daemons:
         chosen, url_from = daemons[0].url, f"labd serve's runtime file {daemons[0].path}"
     else:
-        chosen, url_from = DEFAULT_URL, "the default"
+        chosen, url_from = DEFAULT_URL, "the default: no labd serve of this user is running here"
     if token is not None:
         return Target(chosen, url_from, token, "--token")
     if os.environ.get("LABD_TOKEN"):

@@ -234,3 +234,12 @@ def test_identify_takes_url_as_the_other_commands_do(idle: Served, runtime: Path
     result = labd("identify", idle.url, "--url", "http://127.0.0.1:1", "--stiffness", "0.004",
                   runtime=runtime, cwd=tmp_path)
     assert result.returncode == 2 and "two daemons named" in result.stderr
+
+
+def test_a_command_that_finds_no_daemon_says_where_the_address_came_from(tmp_path: Path) -> None:
+    empty = tmp_path / "runtime"
+    empty.mkdir(mode=0o700)
+    nobody = f"http://127.0.0.1:{free_port()}"
+    result = labd("status", runtime=empty, cwd=tmp_path, LABD_URL=nobody)
+    assert result.returncode == 1 and f"no labd at {nobody}" in result.stderr
+    assert "came from $LABD_URL" in result.stderr and "Traceback" not in result.stderr
