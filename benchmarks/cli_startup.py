@@ -4,7 +4,8 @@ Run by hand:  .venv/bin/python benchmarks/cli_startup.py [--repeat 15] [--out FI
 Times each command as a user's shell runs it (a new process of the installed `labd` script,
 wall clock to exit) `--repeat` times after one unmeasured run: `labd --version`, `labd --help`,
 `labd status` and `labd estop` against a `labd serve --profile sim` this script starts (the
-e-stop is reset between runs), and `python -c pass` for the interpreter's own share. Reports
+e-stop is reset between runs), `labd --version` with LABD_COMMIT set (no git calls, as in a
+wheel or the image), and `python -c pass` for the interpreter's own share. Reports
 median, p90 and max per command, and the number of modules `-X importtime` saw each import,
 and writes them as JSON (default benchmarks/results/cli_startup.json). Target: `labd --version`
 and `labd status` under 0.3 s median.
@@ -72,11 +73,15 @@ def main() -> None:
             "labd status": [str(LABD), "status"],
             "labd estop": [str(LABD), "estop"],
         }
+        # A wheel or the image knows its commit without asking git (LABD_COMMIT): the
+        # difference to "labd --version" is the two git calls a checkout makes.
+        commands["labd --version (LABD_COMMIT set)"] = [str(LABD), "--version"]
         report: dict[str, dict[str, float | int]] = {}
         for name, command in commands.items():
             times = []
+            run_env = dict(env, LABD_COMMIT="0" * 40) if "LABD_COMMIT" in name else env
             for i in range(args.repeat + 1):
-                elapsed = _timed(command, env)
+                elapsed = _timed(command, run_env)
                 if name == "labd estop":
                     httpx.post(f"{url}/api/estop/reset",
                                headers={"Authorization": f"Bearer {TOKEN}"}).raise_for_status()
@@ -85,8 +90,8 @@ def main() -> None:
             times.sort()
             report[name] = {"median_s": statistics.median(times),
                             "p90_s": times[int(0.9 * (len(times) - 1))], "max_s": times[-1],
-                            "modules_imported": _imports(command, env)}
-            print(f"{name:16} median {report[name]['median_s']:.3f} s  "
+                            "modules_imported": _imports(command, run_env)}
+            print(f"{name:34} median {report[name]['median_s']:.3f} s  "
                   f"p90 {report[name]['p90_s']:.3f} s  max {report[name]['max_s']:.3f} s  "
                   f"{report[name]['modules_imported']} modules")
     finally:

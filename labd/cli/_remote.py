@@ -50,7 +50,8 @@ def register(subparsers: Any) -> None:
         "Switches to law KIND with gains by the paper's names: compact (law 29): kv, kp, km, "
         "alpha, n, gamma; energy_shaping (10)+(26): kv, kp, km, alpha, gamma; pid: Kp, Kv, Ki; "
         "open_loop: p0, p1, p2 [bar]. When KIND is the law in use, the gains not given keep "
-        "their values (change one gain with one --gain); another law needs all of its gains. "
+        "their values (change one gain with one --gain); a switch to another law gives its "
+        "gains (the daemon names any missing). "
         "Settings are choices that are not gains (e.g. estimate_start=zero). The daemon's "
         "stability warnings go to stderr.")
     controller.add_argument("kind", choices=_LAWS, metavar="KIND",
