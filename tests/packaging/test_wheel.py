@@ -61,8 +61,11 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _environment(tmp: Path) -> dict[str, str]:
+    # The runtime folder stays the test session's (tests/conftest.py): the installed daemon's
+    # runtime file must not land in the user's own.
     env = {k: v for k, v in os.environ.items()
-           if not k.startswith("LABD_") and k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+           if (not k.startswith("LABD_") or k == "LABD_RUNTIME_DIR")
+           and k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     return {**env, "LABD_DATA_DIR": str(tmp / "data"), "HOME": str(tmp)}
 
 
