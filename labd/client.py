@@ -27,7 +27,6 @@ only the transport differs. They speak HTTP only and import nothing of labd's be
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import csv
 import io
@@ -722,6 +721,8 @@ class AsyncLabdClient:
 
     async def wait_for_state(self, state: str, timeout_s: float = 5.0) -> None:
         """Until the daemon is in ``state`` (tick by tick); ``TimeoutError``, ``LabdStateError``."""
+        import asyncio  # here: the blocking client's scripts (and labd status) never load it
+
         loop = asyncio.get_running_loop()
         wait = _StateWait(state, timeout_s, loop.time())
         if wait.reached(await self.status(), loop.time()):
@@ -742,6 +743,8 @@ class AsyncLabdClient:
         entry into the band for good; ``TimeoutError`` after ``timeout_s``;
         :class:`LabdStateError` on ``ESTOP`` or ``FAULT``.
         """
+        import asyncio
+
         settle: _Settle | None = None
         async with asyncio.timeout(timeout_s + 1.0):
             async with contextlib.aclosing(self.telemetry()) as ticks:
@@ -756,6 +759,8 @@ class AsyncLabdClient:
 
     async def wait_for_figure(self, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
         """Until a finished run's panels exist (see :meth:`LabdClient.wait_for_figure`)."""
+        import asyncio
+
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         while True:
