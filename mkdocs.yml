@@ -54,6 +54,7 @@ nav:
   - Tutorials:
       - First run on the simulated bench: tutorials/first-run-sim.md
       - First run on the real bench: tutorials/first-run-bench.md
+      - The guided bring-up: bringup.md
   - How-to guides:
       - Identify a prototype: how-to/identify.md
       - Run a parameter sweep: how-to/sweep.md
@@ -63,6 +64,7 @@ nav:
       - Script the bench from Python: how-to/scripting.md
       - Write a scenario file: how-to/scenario-file.md
       - Update the locked dependencies: how-to/upgrade-deps.md
+      - The command line on a bench day: cli.md
   - Reference:
       - Command line: reference/cli.md
       - REST and WebSocket API: reference/http-api.md
@@ -72,6 +74,7 @@ nav:
       - Python client: reference/client.md
       - Board protocol: board-protocol.md
       - Board firmware: reference/firmware.md
+      - Board wiring at reset: firmware-wiring.md
       - Aurora tracker notes: aurora.md
   - Explanation:
       - Architecture: explanation/architecture.md

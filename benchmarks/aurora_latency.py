@@ -15,19 +15,18 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import math
 import platform
 import statistics
 import time
-from pathlib import Path
+
+from _results import Result
 
 from labd.emulators import AuroraEmulator, AuroraEmulatorConfig, sensor_pose_from_bending
 from labd.hardware import SerialTransport, open_transport
 from labd.hardware.aurora import decode_bx_header, decode_bx_reply, encode_command
 
 POSE = sensor_pose_from_bending(math.radians(20.0), math.radians(30.0), (0.0, 0.0, -200.0))
-RESULTS = Path(__file__).resolve().parent / "results" / "aurora_latency.json"
 
 
 async def _ask(transport: SerialTransport, name: str, params: str = "") -> bytes:
@@ -80,9 +79,16 @@ async def main(polls: int) -> dict[str, object]:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--polls", type=int, default=400)
+    record = Result("aurora_latency")
     result = asyncio.run(main(parser.parse_args().polls))
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    figures: dict[str, float] = {}
+    for case in result["cases"]:  # type: ignore[attr-defined]
+        name = (f"timer_{case['adapter_latency_timer_ms']:g}ms"
+                + ("_low_latency_asked" if case["asked_for_low_latency"] else ""))
+        for stat in ("p50", "p90", "max"):
+            figures[f"{name}_bx_round_trip_{stat}_ms"] = round(case["round_trip_ms"][stat], 3)
+    record.write(figures, notes="BX round trips through the emulator's USB-serial adapter "
+                 "model: none, a 16 ms latency timer, and the same after asking for low latency")
     for case in result["cases"]:  # type: ignore[attr-defined]
         trip = case["round_trip_ms"]
         print(f"timer {case['adapter_latency_timer_ms']:>4} ms, low latency asked: "

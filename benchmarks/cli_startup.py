@@ -7,7 +7,7 @@ wall clock to exit) `--repeat` times after one unmeasured run: `labd --version`,
 e-stop is reset between runs), `labd --version` with LABD_COMMIT set (no git calls, as in a
 wheel or the image), and `python -c pass` for the interpreter's own share. Reports
 median, p90 and max per command, and the number of modules `-X importtime` saw each import,
-and writes them as JSON (default benchmarks/results/cli_startup.json). Target: `labd --version`
+and writes them as JSON (benchmarks/results/cli_startup.json). Target: `labd --version`
 and `labd status` under 0.3 s median.
 """
 
@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -26,10 +24,10 @@ import time
 from pathlib import Path
 
 import httpx
+from _results import Result
 from _serve import TOKEN, start_serve, wait_ready
 
 LABD = Path(sys.executable).with_name("labd")
-RESULTS = Path(__file__).resolve().parent / "results" / "cli_startup.json"
 TARGET_S = 0.3
 
 
@@ -54,8 +52,8 @@ def _imports(command: list[str], env: dict[str, str]) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=15)
-    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    record = Result("cli_startup")
     proc, url, data = start_serve("sim")
     runtime = tempfile.mkdtemp(prefix="labd-bench-runtime-")
     # The command's own environment: where the daemon is, as a user would have it.
@@ -97,18 +95,14 @@ def main() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-    result = {
-        "benchmark": "cli_startup",
-        "repeat": args.repeat,
-        "target_s": TARGET_S,
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0],
-        "commands": report,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"written to {args.out}")
+    figures: dict[str, float] = {"target_s": TARGET_S, "repeat": args.repeat}
+    for name, numbers in report.items():
+        key = name.replace(" ", "_").replace("-", "").replace("(", "").replace(")", "")
+        figures[f"{key}_median_s"] = round(numbers["median_s"], 4)
+        figures[f"{key}_p90_s"] = round(numbers["p90_s"], 4)
+        figures[f"{key}_modules_imported"] = numbers["modules_imported"]
+    record.write(figures, notes="start-up of the command line; the bare interpreter's start "
+                 "is the floor")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ from labd.core._realtime import (
     unlock_memory,
 )
 from labd.core._resources import SHIPPED_DATA, shipped_data_dir
-from labd.core._toml import MAX_TOML_KEY_CHARS, MAX_TOML_NESTING, TomlBoundsError, loads_bounded
 from labd.core._runtime import (
     LocalDaemon,
     control_socket_path,
@@ -34,6 +33,7 @@ from labd.core._runtime import (
     runtime_dir,
     withdraw_local_daemon,
 )
+from labd.core._toml import MAX_TOML_KEY_CHARS, MAX_TOML_NESTING, TomlBoundsError, loads_bounded
 
 if TYPE_CHECKING:
     from labd.core._types import Measurement, Reference
