@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
 from packaging.markers import Marker
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
+ROOT = Path(__file__).resolve().parents[2]
 LOCKS = ROOT / "requirements"
 # The routes of scripts/setup: lock -> the extras it installs.
 ROUTES = {"headless": (), "viz": ("viz",), "test": ("test",)}
