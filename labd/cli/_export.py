@@ -1,8 +1,9 @@
 """``labd export RUN --mcap FILE``: a run record as MCAP, the format Foxglove opens.
 
 - topic ``/labd/tick``: one JSON message per recorded tick (schema ``labd.Tick``, a JSON
-  Schema of the row: numbers, the text columns as strings, ``pressures_bar`` and
-  ``voltages_v`` as arrays, the terms of u under ``u_terms``), logged at the tick's time;
+  Schema of the row: each column typed as the recorder's row defines it, i.e. as the
+  :class:`~labd.daemon.Snapshot` field it records: text, integer, boolean or number; the
+  triples as arrays, the terms of u under ``u_terms``), logged at the tick's time;
 - topic ``/labd/events``: each event (setpoint, gains, arm, faults, ...) as a
   ``foxglove.Log`` message, faults and e-stops at level ERROR, overruns WARNING;
 - metadata record ``labd.run`` (id, profile, controller, note, ...) and the run's
@@ -14,22 +15,26 @@ Times are wall-clock (UTC): the run's start plus the daemon's time of each tick.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import enum
 import json
 import math
 import sys
+import types
+import typing
 from datetime import datetime
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from labd.cli._plot import _resolve, default_data_dir
-from labd.daemon import RunNotFound, read_events, read_samples
+from labd.daemon import RunNotFound, Snapshot, read_events, read_samples
 
 TICK_TOPIC = "/labd/tick"
 EVENT_TOPIC = "/labd/events"
-_TEXT_COLUMNS = frozenset({"state", "controller", "estimate_kind", "disturbance", "fault"})
-_ARRAYS = ("pressures_bar", "voltages_v")
+_ARRAYS = ("pressures_bar", "voltages_v", "measured_pressures_bar")
 _LOG_LEVELS = {"fault": 4, "estop": 4, "overrun": 3}  # foxglove.Log: INFO 2, WARNING 3, ERROR 4
 
 #: Foxglove's own log schema (https://docs.foxglove.dev/docs/visualization/message-schemas/log).
@@ -72,16 +77,59 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+@cache
+def _field_kinds() -> dict[str, str]:
+    """Each Snapshot field's kind of cell: ``text``, ``integer``, ``boolean`` or ``number``.
+
+    The recorder writes one column (or a group of columns) per Snapshot field, so the
+    field's type is the column's: a field added to the record needs nothing here.
+    """
+    hints = typing.get_type_hints(Snapshot)
+    return {field.name: _kind(hints[field.name]) for field in dataclasses.fields(Snapshot)}
+
+
+def _kind(hint: Any) -> str:
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        return _kind(args[0]) if len(args) == 1 else "number"
+    if typing.get_origin(hint) in (tuple, dict):  # triples, u_terms, q: numbers per column
+        return _kind(args[0]) if args else "number"
+    if isinstance(hint, type) and issubclass(hint, str | enum.Enum):
+        return "text"
+    if hint is bool:
+        return "boolean"
+    if hint is int:
+        return "integer"
+    return "number"
+
+
+def _column_kind(name: str) -> str:
+    """The kind of a CSV column: its Snapshot field's (``q3`` is field ``q``).
+
+    A column no field accounts for (a record from another labd version) is ``unknown``.
+    """
+    field = name.partition(".")[0]
+    if field not in _field_kinds() and field[:1] == "q" and field[1:].isdigit():
+        field = "q"
+    return _field_kinds().get(field, "unknown")
+
+
 def _cell(name: str, text: str) -> Any:
-    if name in _TEXT_COLUMNS:
+    kind = _column_kind(name)
+    if kind == "text":
         return text or None
     if text == "":
         return None
-    if text in ("True", "False"):
-        return text == "True"
-    if name == "tick":
+    if kind == "boolean":
+        return text in ("1", "True")
+    if kind == "integer":
         return int(text)
-    value = float(text)
+    try:
+        value = float(text)
+    except ValueError:
+        if kind == "unknown":
+            return text
+        raise ValueError(f"column {name!r}: {text!r} is not a number") from None
     return value if math.isfinite(value) else None
 
 
@@ -101,22 +149,28 @@ def tick_message(row: dict[str, str]) -> dict[str, Any]:
     return message
 
 
+_JSON_TYPES = {
+    "text": {"type": ["string", "null"]},
+    "integer": {"type": ["integer", "null"]},
+    "boolean": {"type": ["boolean", "null"]},
+    "number": {"type": ["number", "null"]},
+    "unknown": {"type": ["number", "string", "null"]},
+}
+
+
 def tick_schema(header: list[str]) -> dict[str, Any]:
     """The JSON Schema of :func:`tick_message` for a run's columns."""
-    number = {"type": ["number", "null"]}
     properties: dict[str, Any] = {}
     for name in header:
         group, dot, part = name.partition(".")
-        if name == "tick":
-            properties[name] = {"type": "integer"}
-        elif not dot:
-            properties[name] = {"type": ["string", "null"]} if name in _TEXT_COLUMNS else \
-                {"type": ["number", "boolean", "null"]}
+        cell = dict(_JSON_TYPES[_column_kind(name)])
+        if not dot:
+            properties[name] = cell
         elif group in _ARRAYS:
-            properties[group] = {"type": "array", "items": number, "minItems": 3, "maxItems": 3}
+            properties[group] = {"type": "array", "items": cell, "minItems": 3, "maxItems": 3}
         else:
             properties.setdefault(group, {"type": "object", "properties": {}})
-            properties[group]["properties"][part] = number
+            properties[group]["properties"][part] = cell
     return {"title": "labd.Tick", "type": "object", "properties": properties}
 
 
