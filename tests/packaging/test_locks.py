@@ -20,7 +20,7 @@ from packaging.utils import canonicalize_name
 
 LOCKS = ROOT / "requirements"
 # The routes of scripts/setup: lock -> the extras it installs.
-ROUTES = {"headless": (), "viz": ("viz",), "test": ("test",)}
+ROUTES = {"headless": (), "viz": ("viz",), "bluesky": ("bluesky",), "test": ("test",)}
 
 
 @dataclass(frozen=True)
