@@ -8,6 +8,7 @@
     bench = LabdBench("http://127.0.0.1:8000", token="...", name="bench")
     bench.connect_in(RE)   # connect on the RunEngine's loop; e-stop on its abort and halt
     RE(list_scan([bench], bench, [0.2, 0.4, 0.6]))
+    bench.close()
 
 - ``bench.set(theta)``: the setpoint, as a movable; the move completes once
   ``|theta - theta_d| <= tolerance`` has held for ``settle_time`` (both configuration
@@ -188,6 +189,10 @@ class LabdBench(StandardReadable, Movable[float], Stoppable):
 
         call_in_bluesky_event_loop(connect(), timeout=timeout_s + 5.0)
         self.watch(RE)
+
+    def close(self) -> None:
+        """Close the connections to the daemon (on the RunEngine's loop, where they live)."""
+        call_in_bluesky_event_loop(self._client.close())
 
 
 def _theta(status: dict[str, Any]) -> float:

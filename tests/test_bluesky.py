@@ -33,6 +33,7 @@ def engine(served: Served) -> Iterator[tuple[RunEngine, LabdBench]]:
                       name="bench")
     bench.connect_in(RE)
     yield RE, bench
+    bench.close()
     if served.status()["state"] == "ESTOP":
         served.http.post("/api/estop/reset").raise_for_status()
 
