@@ -14,6 +14,7 @@ DATA_FOLDERS = {
     "labd._data.hardware_profiles": "hardware_profiles",
     "labd._data.scenarios.paper": "scenarios/paper",
     "labd._data.scenarios.experiments": "scenarios/experiments",
+    "labd._data.foxglove_layouts": "foxglove_layouts",
 }
 
 setup(
@@ -25,6 +26,7 @@ setup(
         "labd._data.hardware_profiles": ["*.toml"],
         "labd._data.scenarios.paper": ["*.toml"],
         "labd._data.scenarios.experiments": ["*.toml"],
+        "labd._data.foxglove_layouts": ["*.json"],
     },
     include_package_data=False,
 )

@@ -6,10 +6,17 @@
   triples as arrays, the terms of u under ``u_terms``), logged at the tick's time;
 - topic ``/labd/events``: each event (setpoint, gains, arm, faults, ...) as a
   ``foxglove.Log`` message, faults and e-stops at level ERROR, overruns WARNING;
+- topics ``/labd/tf`` (``foxglove.FrameTransforms``: the tracker's frame, the bending plane,
+  one frame per link, the tip, the setpoint's plane) and ``/labd/scene``
+  (``foxglove.SceneUpdate``: the links, the setpoint's ghost, the estimated tip force as an
+  arrow), one of each per tick: the robot in Foxglove's 3D panel (``_foxglove_scene``);
 - metadata record ``labd.run`` (id, profile, controller, note, ...) and the run's
   ``metadata.json``, ``exit.json`` and figures as attachments.
 
-Times are wall-clock (UTC): the run's start plus the daemon's time of each tick.
+The Foxglove messages and their schemas are foxglove-sdk's (protobuf). Times are wall-clock
+(UTC): the run's start plus the daemon's time of each tick. The layout that shows all of it
+(3D panel, plots of theta, theta_d, the pressures and the estimate, the log) ships with labd:
+:func:`layout_path`, printed by the command.
 """
 
 from __future__ import annotations
@@ -27,28 +34,27 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from foxglove.messages import FrameTransforms, Log, LogLevel, SceneUpdate, Timestamp
 from mcap.writer import CompressionType, Writer
 
+from labd.cli._foxglove_scene import RobotScene
 from labd.cli._plot import _resolve, default_data_dir
+from labd.core import shipped_data_dir
 from labd.daemon import RunNotFound, Snapshot, read_events, read_samples
+from labd.model import Chain, DisturbanceKind
+from labd.profiles import Profile, load_profile
 
 TICK_TOPIC = "/labd/tick"
 EVENT_TOPIC = "/labd/events"
+TF_TOPIC = "/labd/tf"
+SCENE_TOPIC = "/labd/scene"
 _ARRAYS = ("pressures_bar", "voltages_v", "measured_pressures_bar")
-_LOG_LEVELS = {"fault": 4, "estop": 4, "overrun": 3}  # foxglove.Log: INFO 2, WARNING 3, ERROR 4
+_LOG_LEVELS = {"fault": LogLevel.Error, "estop": LogLevel.Error, "overrun": LogLevel.Warning}
 
-#: Foxglove's own log schema (https://docs.foxglove.dev/docs/visualization/message-schemas/log).
-FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log", "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                                       "nsec": {"type": "integer",
-                                                                "minimum": 0}}},
-        "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5]},
-        "message": {"type": "string"}, "name": {"type": "string"},
-        "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0},
-    },
-}
+
+def layout_path() -> Path:
+    """The Foxglove layout shipped with labd (import it in Foxglove: Layouts, Import)."""
+    return shipped_data_dir("foxglove_layouts") / "labd.json"
 
 
 def register(subparsers: Any) -> None:
@@ -60,13 +66,17 @@ def register(subparsers: Any) -> None:
                         help="the MCAP file to write")
     export.add_argument("--data-dir", type=Path, default=None,
                         help="data folder holding runs/ (default: $LABD_DATA_DIR, else ./data)")
+    export.add_argument("--profile", default=None, metavar="NAME_OR_FILE",
+                        help="the profile whose chain the 3D topics draw (default: the run's, "
+                             "by name)")
     export.set_defaults(handler=_export)
 
 
 def _export(args: argparse.Namespace) -> int:
     try:
         run_dir = _resolve(args.run, args.data_dir or default_data_dir())
-        count = export_mcap(run_dir, args.mcap)
+        profile = load_profile(args.profile) if args.profile is not None else None
+        count = export_mcap(run_dir, args.mcap, profile=profile)
     except RunNotFound as exc:
         print(f"labd export: {exc}", file=sys.stderr)
         return 2
@@ -74,6 +84,7 @@ def _export(args: argparse.Namespace) -> int:
         print(f"labd export: {exc}", file=sys.stderr)
         return 1
     print(f"{args.mcap}: {count} ticks from run {run_dir.name}")
+    print(f"Foxglove layout (3D panel, plots, log): {layout_path()}")
     return 0
 
 
@@ -178,9 +189,35 @@ def _ns(seconds: float) -> int:
     return max(0, round(seconds * 1e9))
 
 
-def export_mcap(run_dir: Path, out: Path) -> int:
-    """Write ``run_dir`` as MCAP to ``out``; returns the number of ticks written."""
+def _stamp(ns: int) -> Timestamp:
+    return Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def _scene_for(metadata: dict[str, Any], profile: Profile | None) -> RobotScene:
+    if profile is None:
+        name = metadata.get("profile")
+        if not isinstance(name, str):
+            raise ValueError("the run's metadata names no profile: give --profile")
+        try:
+            profile = load_profile(name)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"the run's profile {name!r}: {exc} (give --profile)") from exc
+    plant = profile.plant
+    chain = Chain.paper(plant.joints, length=plant.length_m, mass=plant.mass_kg,
+                        stiffness=plant.stiffness_n_m_per_rad,
+                        damping=plant.damping_n_m_s_per_rad)
+    # As the 3D view: on a bench only the tip is measured; its estimate is read as a tip mass.
+    assumed: DisturbanceKind = "none" if profile.tier == "sim" else "tip_force"
+    return RobotScene(chain, assumed)
+
+
+def export_mcap(run_dir: Path, out: Path, *, profile: Profile | None = None) -> int:
+    """Write ``run_dir`` as MCAP to ``out``; returns the number of ticks written.
+
+    ``profile`` gives the chain of the 3D topics (default: the run's profile, by name).
+    """
     metadata = json.loads((run_dir / "metadata.json").read_text())
+    scene = _scene_for(metadata, profile)
     header, rows = read_samples(run_dir)
     events = read_events(run_dir)
     started = datetime.fromisoformat(metadata["started_at"]).timestamp()
@@ -198,26 +235,34 @@ def export_mcap(run_dir: Path, out: Path) -> int:
         tick_schema_id = writer.register_schema(
             "labd.Tick", "jsonschema", json.dumps(tick_schema(header)).encode())
         ticks = writer.register_channel(TICK_TOPIC, "json", tick_schema_id)
-        log_schema_id = writer.register_schema(
-            "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode())
-        log = writer.register_channel(EVENT_TOPIC, "json", log_schema_id)
+        log, tf, scene_channel = (
+            writer.register_channel(topic, "protobuf", writer.register_schema(
+                schema.name, schema.encoding, schema.data))
+            for topic, schema in ((EVENT_TOPIC, Log.get_schema()),
+                                  (TF_TOPIC, FrameTransforms.get_schema()),
+                                  (SCENE_TOPIC, SceneUpdate.get_schema())))
         for sequence, row in enumerate(rows):
             when = _ns(offset + float(row["t"]))
-            data = json.dumps(tick_message(row), allow_nan=False).encode()
+            message = tick_message(row)
+            data = json.dumps(message, allow_nan=False).encode()
             writer.add_message(ticks, log_time=when, publish_time=when, data=data,
                                sequence=sequence)
+            transforms, update = scene.messages(message, _stamp(when))
+            writer.add_message(tf, log_time=when, publish_time=when,
+                               data=transforms.encode(), sequence=sequence)
+            writer.add_message(scene_channel, log_time=when, publish_time=when,
+                               data=update.encode(), sequence=sequence)
         for sequence, event in enumerate(events):
             t = event.get("t")
             when = _ns(offset + t) if isinstance(t, int | float) else _ns(started)
             detail = json.dumps(event.get("detail", {}), sort_keys=True)
-            message = {
-                "timestamp": {"sec": when // 1_000_000_000, "nsec": when % 1_000_000_000},
-                "level": _LOG_LEVELS.get(event.get("kind", ""), 2),
-                "message": f"{event.get('kind')}: {detail}",
-                "name": event.get("client") or "labd", "file": "events.jsonl", "line": sequence,
-            }
-            writer.add_message(log, log_time=when, publish_time=when,
-                               data=json.dumps(message).encode(), sequence=sequence)
+            entry = Log(
+                timestamp=_stamp(when),
+                level=_LOG_LEVELS.get(str(event.get("kind", "")), LogLevel.Info),
+                message=f"{event.get('kind')}: {detail}",
+                name=str(event.get("client") or "labd"), file="events.jsonl", line=sequence)
+            writer.add_message(log, log_time=when, publish_time=when, data=entry.encode(),
+                               sequence=sequence)
         flat = {key: value if isinstance(value, str) else json.dumps(value)
                 for key, value in metadata.items()}
         writer.add_metadata("labd.run", flat)

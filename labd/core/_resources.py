@@ -1,4 +1,4 @@
-"""The data labd ships with: the dashboard, the hardware profiles, the paper's scenarios.
+"""The data labd ships with: the dashboard, profiles, scenarios and the Foxglove layout.
 
 A wheel carries them inside the package (``labd/_data/...``, mapped from the repository's
 top-level folders by ``setup.py``) and they are found through ``importlib.resources``; a
@@ -13,11 +13,12 @@ from typing import Literal
 
 __all__ = ["SHIPPED_DATA", "shipped_data_dir"]
 
-ShippedData = Literal["web", "hardware_profiles", "scenarios/paper", "scenarios/experiments"]
+ShippedData = Literal["web", "hardware_profiles", "scenarios/paper", "scenarios/experiments",
+                      "foxglove_layouts"]
 
 #: Each shipped folder: its place in the repository (and, under ``labd/_data``, in a wheel).
 SHIPPED_DATA: tuple[ShippedData, ...] = (
-    "web", "hardware_profiles", "scenarios/paper", "scenarios/experiments")
+    "web", "hardware_profiles", "scenarios/paper", "scenarios/experiments", "foxglove_layouts")
 
 
 def shipped_data_dir(name: ShippedData) -> Path:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import subprocess
 import sys
 import time
@@ -16,8 +17,10 @@ from typing import Any
 
 import pytest
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from served import Served
 
+from labd.cli._export import layout_path
 from labd.daemon import read_samples
 
 pytestmark = pytest.mark.timeout(240)
@@ -190,3 +193,91 @@ def test_a_run_cut_short_by_a_full_disk_exports(tmp_path: Path) -> None:
             assert time.monotonic() - started < 120
             assert "RUNNING" in {t["state"] for t in ticks}
             assert ticks[-1]["tick"] < ticks_at_stop  # the rows after the disk filled are lost
+
+
+def decoded(path: Path, topic: str) -> list[tuple[Any, int, Any]]:
+    # Decoded by mcap-protobuf-support from the schema the file carries (a FileDescriptorSet),
+    # independently of the SDK that wrote them.
+    with path.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        return [(schema, message.log_time, proto)
+                for schema, _channel, message, proto in reader.iter_decoded_messages(
+                    topics=[topic])]
+
+
+def test_the_export_draws_the_robot_in_3d_and_logs_as_foxglove_messages(
+    served: Served, tmp_path: Path
+) -> None:
+    served.http.put("/api/setpoint", json={"theta_rad": 0.6, "phi_rad": 0.5}).raise_for_status()
+    run_id = running(served, "3d")
+    served.http.put("/api/sim/disturbance",
+                    json={"kind": "tip_force", "value": 0.02}).raise_for_status()
+    ticks_pass(served, 60)
+    served.http.put("/api/sim/disturbance", json={"kind": "none"}).raise_for_status()
+    served.http.post("/api/disarm").raise_for_status()
+    stop_run(served)
+    out = tmp_path / "3d.mcap"
+    result = export(served, run_id, out)
+    assert result.returncode == 0, result.stderr
+    layout = Path(result.stdout.split("Foxglove layout (3D panel, plots, log): ")[1].strip())
+    assert layout == layout_path() and layout.is_file()
+    _, ticks = read_ticks(out)
+
+    transforms = decoded(out, "/labd/tf")
+    scenes = decoded(out, "/labd/scene")
+    logs = decoded(out, "/labd/events")
+    assert len(transforms) == len(scenes) == len(ticks)
+    assert {s.name for s, _, _ in transforms} == {"foxglove.FrameTransforms"}
+    assert {s.name for s, _, _ in scenes} == {"foxglove.SceneUpdate"}
+    assert {s.name for s, _, _ in logs} == {"foxglove.Log"}
+    assert all(s.encoding == "protobuf" for s, _, _ in transforms + scenes + logs)
+
+    for tick, (_, when, tf), (_, _, scene) in zip(ticks, transforms, scenes, strict=True):
+        frames = {t.child_frame_id: t for t in tf.transforms}
+        assert set(frames) == {"base", "plane", "setpoint", "link_1", "link_2", "link_3", "tip"}
+        assert frames["base"].parent_frame_id == "tracker"
+        assert frames["tip"].parent_frame_id == "plane"
+        stamp = frames["tip"].timestamp
+        assert stamp.seconds * 10**9 + stamp.nanos == when
+        # The tip's frame turns about the plane's y by the sum of the plant's joint angles.
+        bend = tick["q1"] + tick["q2"] + tick["q3"]
+        assert frames["tip"].rotation.y == pytest.approx(math.sin(bend / 2), abs=1e-9)
+        assert frames["plane"].rotation.z == pytest.approx(math.sin(tick["phi"] / 2), abs=1e-9)
+        assert frames["setpoint"].rotation.z == pytest.approx(math.sin(tick["phi_d"] / 2),
+                                                              abs=1e-9)
+        entities = {e.id: e for e in scene.entities}
+        assert len(entities["links"].cylinders) == 4  # the stub and three links
+        assert entities["links"].frame_id == "plane"
+        assert len(entities["setpoint"].cylinders) == 4
+        assert entities["setpoint"].cylinders[0].color.a < 1  # the ghost is translucent
+    # The links end at the tip: the last cylinder's far end is the tip frame's origin.
+    tip = frames["tip"].translation
+    last = entities["links"].cylinders[-1]
+    assert math.dist((tip.x, tip.y, tip.z), (last.pose.position.x, last.pose.position.y,
+                                             last.pose.position.z)) == pytest.approx(
+        last.size.z / 2, rel=1e-6)
+    forced = [e for (_, _, s), t in zip(scenes, ticks, strict=True) if t["disturbance"] != "none"
+              for e in s.entities if e.id == "estimate"]
+    assert forced and any(len(e.arrows) == 1 for e in forced)
+    assert [m.message.split(":")[0] for _, _, m in logs][:2] == ["arm", "running"]
+    assert all(m.level in (2, 3, 4) for _, _, m in logs)
+
+
+def test_the_shipped_layout_shows_the_exports_topics() -> None:
+    layout = json.loads(layout_path().read_text(encoding="utf-8"))
+    panels = layout["configById"]
+    kinds = {panel_id.split("!")[0] for panel_id in panels}
+    assert {"3D", "Plot", "RosOut"} <= kinds
+    plotted = {path["value"] for panel_id, config in panels.items()
+               if panel_id.startswith("Plot!") for path in config["paths"]}
+    assert {"/labd/tick.theta", "/labd/tick.theta_d", "/labd/tick.estimate",
+            "/labd/tick.pressures_bar[0]"} <= plotted
+    three_d = next(config for panel_id, config in panels.items() if panel_id.startswith("3D!"))
+    assert "/labd/scene" in three_d["topics"] and three_d["followTf"] == "tracker"
+    log = next(config for panel_id, config in panels.items() if panel_id.startswith("RosOut!"))
+    assert log["topicToRender"] == "/labd/events"
+
+    def leaves(node: Any) -> set[str]:
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(layout["layout"]) == set(panels)  # every panel is placed, none dangles

@@ -42,6 +42,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert "labd/_data/hardware_profiles/sim.toml" in names
     assert "labd/_data/scenarios/paper/fig3b_pid_ki20.toml" in names
     assert "labd/_data/scenarios/experiments/fig10_pid_ki20.toml" in names
+    assert "labd/_data/foxglove_layouts/labd.json" in names
 
     venv = base / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
