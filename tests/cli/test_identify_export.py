@@ -24,6 +24,7 @@ from typing import Any
 
 import pytest
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from served import TOKEN, Served
 
 from labd.client import FIGURE, LabdClient
@@ -120,13 +121,16 @@ def test_export_writes_mcap_that_the_mcap_library_reads(
     assert result.returncode == 0, result.stderr
 
     with out.open("rb") as stream:
-        reader = make_reader(stream)
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         ticks, logs = [], []
-        for schema, channel, message in reader.iter_messages():
+        for schema, channel, message in reader.iter_messages(topics=["/labd/tick"]):
             assert schema is not None and schema.encoding == "jsonschema"
             assert channel.message_encoding == "json"
-            (ticks if channel.topic == "/labd/tick" else logs).append(
-                (schema, message.log_time, json.loads(message.data)))
+            ticks.append((schema, message.log_time, json.loads(message.data)))
+        for schema, channel, _, log in reader.iter_decoded_messages(topics=["/labd/events"]):
+            assert schema is not None and schema.encoding == "protobuf"
+            assert channel.message_encoding == "protobuf"
+            logs.append((schema, log))
         attachments = {a.name: a for a in reader.iter_attachments()}
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert len(ticks) == len(rows) == run["rows_written"]
@@ -140,9 +144,9 @@ def test_export_writes_mcap_that_the_mcap_library_reads(
     assert first["pressures_bar"] == [rows[0][f"pressures_bar.{i}"] for i in range(3)]
     assert first["state"] == "RUNNING" and first["controller"] == "open_loop"
     assert ticks[-1][2]["tick"] - first["tick"] == len(rows) - 1
-    assert [m["message"].split(":")[0] for _, _, m in logs] == [e["kind"] for e in events]
-    assert json.loads(logs[0][0].data)["title"] == "foxglove.Log"
-    assert all(m["level"] in (2, 3, 4) for _, _, m in logs)
+    assert [m.message.split(":")[0] for _, m in logs] == [e["kind"] for e in events]
+    assert logs[0][0].name == "foxglove.Log"
+    assert all(m.level in (2, 3, 4) for _, m in logs)
     assert attachments[FIGURE].media_type == "image/png"
     assert attachments[FIGURE].data.startswith(b"\x89PNG")
     assert json.loads(attachments["metadata.json"].data)["id"] == run_id
