@@ -1,69 +1,65 @@
 """``labd export RUN --mcap FILE``: a run record as MCAP, the format Foxglove opens.
 
 - topic ``/labd/tick``: one JSON message per recorded tick (schema ``labd.Tick``, a JSON
-  Schema of the row: numbers, the text columns as strings, ``pressures_bar`` and
-  ``voltages_v`` as arrays, the terms of u under ``u_terms``), logged at the tick's time;
+  Schema of the row: each column typed as the recorder's row defines it, i.e. as the
+  :class:`~labd.daemon.Snapshot` field it records: text, integer, boolean or number; the
+  triples as arrays, the terms of u under ``u_terms``), logged at the tick's time;
 - topic ``/labd/events``: each event (setpoint, gains, arm, faults, ...) as a
   ``foxglove.Log`` message, faults and e-stops at level ERROR, overruns WARNING;
+- topics ``/labd/tf`` (``foxglove.FrameTransforms``: the tracker's frame, the bending plane,
+  one frame per link, the tip, the setpoint's plane) and ``/labd/scene``
+  (``foxglove.SceneUpdate``: the links, the setpoint's ghost, the estimated tip force as an
+  arrow), one of each per tick: the robot in Foxglove's 3D panel (``_foxglove_scene``);
 - metadata record ``labd.run`` (id, profile, controller, note, ...) and the run's
   ``metadata.json``, ``exit.json`` and figures as attachments.
 
-Times are wall-clock (UTC): the run's start plus the daemon's time of each tick.
+The Foxglove messages and their schemas are foxglove-sdk's (protobuf). Times are wall-clock
+(UTC): the run's start plus the daemon's time of each tick. The layout that shows all of it
+(3D panel, plots of theta, theta_d, the pressures and the estimate, the log) ships with labd:
+:func:`layout_path`, printed by the command.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from labd.cli._plot import _resolve, default_data_dir
 
-TICK_TOPIC = "/labd/tick"
-EVENT_TOPIC = "/labd/events"
-_TEXT_COLUMNS = frozenset({"state", "controller", "estimate_kind", "disturbance", "fault"})
-_ARRAYS = ("pressures_bar", "voltages_v")
-_LOG_LEVELS = {"fault": 4, "estop": 4, "overrun": 3}  # foxglove.Log: INFO 2, WARNING 3, ERROR 4
 
-#: Foxglove's own log schema (https://docs.foxglove.dev/docs/visualization/message-schemas/log).
-FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log", "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                                       "nsec": {"type": "integer",
-                                                                "minimum": 0}}},
-        "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5]},
-        "message": {"type": "string"}, "name": {"type": "string"},
-        "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0},
-    },
-}
+def layout_path() -> Path:
+    """The Foxglove layout shipped with labd (import it in Foxglove: Layouts, Import)."""
+    from labd.core import shipped_data_dir
+
+    return shipped_data_dir("foxglove_layouts") / "labd.json"
 
 
 def register(subparsers: Any) -> None:
     """Add the ``export`` sub-command."""
     export = subparsers.add_parser(
-        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures",
-        description="Writes a recorded run as one MCAP file, the format Foxglove opens: every "
-        "tick on /labd/tick, the events on /labd/events (faults and e-stops as errors), the "
-        "run's metadata and figures as attachments.")
+        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures")
     export.add_argument("run", help="run id (under the data folder) or a run folder's path")
     export.add_argument("--mcap", type=Path, required=True, metavar="FILE",
                         help="the MCAP file to write")
     export.add_argument("--data-dir", type=Path, default=None,
                         help="data folder holding runs/ (default: $LABD_DATA_DIR, else ./data)")
+    export.add_argument("--profile", default=None, metavar="NAME_OR_FILE",
+                        help="the profile whose chain the 3D topics draw (default: the run's, "
+                             "by name)")
     export.set_defaults(handler=_export)
 
 
 def _export(args: argparse.Namespace) -> int:
+    from labd.cli._export_mcap import export_mcap
+    from labd.profiles import load_profile
     from labd.runs import RunNotFound
 
     try:
         run_dir = _resolve(args.run, args.data_dir or default_data_dir())
-        count = export_mcap(run_dir, args.mcap)
+        profile = load_profile(args.profile) if args.profile is not None else None
+        count = export_mcap(run_dir, args.mcap, profile=profile)
     except RunNotFound as exc:
         print(f"labd export: {exc}", file=sys.stderr)
         return 2
@@ -71,116 +67,7 @@ def _export(args: argparse.Namespace) -> int:
         print(f"labd export: {exc}", file=sys.stderr)
         return 1
     print(f"{args.mcap}: {count} ticks from run {run_dir.name}")
+    print(f"Foxglove layout (3D panel, plots, log): {layout_path()}")
     return 0
 
 
-def _cell(name: str, text: str) -> Any:
-    if name in _TEXT_COLUMNS:
-        return text or None
-    if text == "":
-        return None
-    if text in ("True", "False"):
-        return text == "True"
-    if name == "tick":
-        return int(text)
-    value = float(text)
-    return value if math.isfinite(value) else None
-
-
-def tick_message(row: dict[str, str]) -> dict[str, Any]:
-    """A CSV row as the nested message: ``pressures_bar.0`` -> ``pressures_bar[0]``, ..."""
-    message: dict[str, Any] = {}
-    for name, text in row.items():
-        value = _cell(name, text)
-        group, dot, part = name.partition(".")
-        if not dot:
-            message[name] = value
-        elif group in _ARRAYS:
-            array = message.setdefault(group, [None, None, None])
-            array[int(part)] = value
-        else:
-            message.setdefault(group, {})[part] = value
-    return message
-
-
-def tick_schema(header: list[str]) -> dict[str, Any]:
-    """The JSON Schema of :func:`tick_message` for a run's columns."""
-    number = {"type": ["number", "null"]}
-    properties: dict[str, Any] = {}
-    for name in header:
-        group, dot, part = name.partition(".")
-        if name == "tick":
-            properties[name] = {"type": "integer"}
-        elif not dot:
-            properties[name] = {"type": ["string", "null"]} if name in _TEXT_COLUMNS else \
-                {"type": ["number", "boolean", "null"]}
-        elif group in _ARRAYS:
-            properties[group] = {"type": "array", "items": number, "minItems": 3, "maxItems": 3}
-        else:
-            properties.setdefault(group, {"type": "object", "properties": {}})
-            properties[group]["properties"][part] = number
-    return {"title": "labd.Tick", "type": "object", "properties": properties}
-
-
-def _ns(seconds: float) -> int:
-    return max(0, round(seconds * 1e9))
-
-
-def export_mcap(run_dir: Path, out: Path) -> int:
-    """Write ``run_dir`` as MCAP to ``out``; returns the number of ticks written."""
-    from mcap.writer import CompressionType, Writer
-
-    from labd.runs import read_events, read_samples
-
-    metadata = json.loads((run_dir / "metadata.json").read_text())
-    header, rows = read_samples(run_dir)
-    events = read_events(run_dir)
-    started = datetime.fromisoformat(metadata["started_at"]).timestamp()
-    # Daemon time -> wall clock: an event's (t, wall) pair if there is one, else the run's
-    # start at its first tick.
-    timed = [e for e in events if e.get("wall") and isinstance(e.get("t"), int | float)]
-    if timed:
-        offset = datetime.fromisoformat(timed[0]["wall"]).timestamp() - timed[0]["t"]
-    else:
-        offset = started - (float(rows[0]["t"]) if rows else 0.0)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("wb") as stream:
-        writer = Writer(stream, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="labd")
-        tick_schema_id = writer.register_schema(
-            "labd.Tick", "jsonschema", json.dumps(tick_schema(header)).encode())
-        ticks = writer.register_channel(TICK_TOPIC, "json", tick_schema_id)
-        log_schema_id = writer.register_schema(
-            "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode())
-        log = writer.register_channel(EVENT_TOPIC, "json", log_schema_id)
-        for sequence, row in enumerate(rows):
-            when = _ns(offset + float(row["t"]))
-            data = json.dumps(tick_message(row), allow_nan=False).encode()
-            writer.add_message(ticks, log_time=when, publish_time=when, data=data,
-                               sequence=sequence)
-        for sequence, event in enumerate(events):
-            t = event.get("t")
-            when = _ns(offset + t) if isinstance(t, int | float) else _ns(started)
-            detail = json.dumps(event.get("detail", {}), sort_keys=True)
-            message = {
-                "timestamp": {"sec": when // 1_000_000_000, "nsec": when % 1_000_000_000},
-                "level": _LOG_LEVELS.get(event.get("kind", ""), 2),
-                "message": f"{event.get('kind')}: {detail}",
-                "name": event.get("client") or "labd", "file": "events.jsonl", "line": sequence,
-            }
-            writer.add_message(log, log_time=when, publish_time=when,
-                               data=json.dumps(message).encode(), sequence=sequence)
-        flat = {key: value if isinstance(value, str) else json.dumps(value)
-                for key, value in metadata.items()}
-        writer.add_metadata("labd.run", flat)
-        created = _ns(started)
-        attachments = [run_dir / "metadata.json", run_dir / "exit.json",
-                       *sorted((run_dir / "figures").glob("*.png"))]
-        for path in attachments:
-            if path.is_file():
-                media = "image/png" if path.suffix == ".png" else "application/json"
-                writer.add_attachment(create_time=created, log_time=created,
-                                      name=path.relative_to(run_dir).as_posix(),
-                                      media_type=media, data=path.read_bytes())
-        writer.finish()  # type: ignore[no-untyped-call]
-    return len(rows)
