@@ -140,7 +140,9 @@ def http_reference() -> str:
             anchor = "".join(c if c.isalnum() else "-" for c in anchor).strip("-")
             out.append(f"| {method.upper()} | [`{path}`](#{anchor}) | "
                        f"{_cell(operation.get('summary', ''))} |")
-    websockets = [r for r in app.routes if isinstance(r, WebSocketRoute)]
+    from labd.daemon.api import served_routes
+
+    websockets = [r for r in served_routes(app) if isinstance(r, WebSocketRoute)]
     for route in websockets:
         anchor = f"websocket-{route.path.strip('/').replace('/', '-')}"
         summary = ((route.endpoint.__doc__ or "").strip().splitlines() or [""])[0]

@@ -1,5 +1,7 @@
-"""What ``labd export`` writes (``labd/cli/_export.py`` registers the command; this loads
-foxglove-sdk, mcap and the model only when a run is exported).
+"""What ``labd export`` writes: the MCAP file, its Foxglove messages and the 3D topics.
+
+``labd/cli/_export.py`` registers the command and imports this module only when a run is
+exported: foxglove-sdk, mcap and the model are not loaded by ``labd --version``.
 """
 
 from __future__ import annotations

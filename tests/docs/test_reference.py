@@ -53,14 +53,16 @@ def test_every_route_of_the_app_is_in_the_reference() -> None:
     from fastapi.routing import APIRoute
     from starlette.routing import WebSocketRoute
 
+    from labd.daemon.api import served_routes
+
     app = hooks.docs_app()
     page = hooks.http_reference()
     # as OpenAPI writes a path: without Starlette's convertors ({name:path} is {name})
-    routes = [(method, re.sub(r"\{(\w+):\w+\}", r"{\1}", r.path)) for r in app.routes
+    routes = [(method, re.sub(r"\{(\w+):\w+\}", r"{\1}", r.path)) for r in served_routes(app)
               if isinstance(r, APIRoute) and r.include_in_schema for method in r.methods]
     assert routes, "the app has no routes"
     missing = [f"{m} {p}" for m, p in routes if f"## {m} `{p}`" not in page]
-    missing += [f"WebSocket {r.path}" for r in app.routes if isinstance(r, WebSocketRoute)
+    missing += [f"WebSocket {r.path}" for r in served_routes(app) if isinstance(r, WebSocketRoute)
                 and f"## WebSocket `{r.path}`" not in page]
     assert not missing, missing
     assert "## WebSocket `/ws/telemetry`" in page

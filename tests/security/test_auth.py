@@ -25,6 +25,7 @@ from processes import descendants
 from served import LABD, TOKEN, Served, free_port
 
 from labd.daemon import Settings
+from labd.daemon.api import served_routes
 from labd.daemon.testing import in_process_app
 
 SECRET = "s3cret-token-0123456789abcdef"
@@ -68,7 +69,7 @@ BAD = bad_credentials(SECRET)
 
 def app_routes() -> list[APIRoute]:
     app = in_process_app(Settings(token=SECRET, viz=False))
-    return [r for r in app.routes if isinstance(r, APIRoute)]
+    return [r for r in served_routes(app) if isinstance(r, APIRoute)]
 
 
 def writes() -> list[tuple[str, str]]:
@@ -77,6 +78,12 @@ def writes() -> list[tuple[str, str]]:
 
 
 GATED = [w for w in writes() if w not in UNGATED_WRITES]
+
+
+def test_the_gated_writes_are_the_daemons_writes() -> None:
+    # The parametrised checks below are only as good as this list.
+    assert {("PUT", "/api/setpoint"), ("PUT", "/api/controller"), ("POST", "/api/arm"),
+            ("POST", "/api/runs")} <= set(GATED)
 
 
 def dependency_calls(route: APIRoute) -> list[Callable[..., Any]]:

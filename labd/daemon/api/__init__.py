@@ -5,7 +5,7 @@ the socket link in ``labd serve``, an in-process port in tests (``labd.daemon.te
 imports nothing of the control process (``labd.daemon.control``).
 """
 
-from labd.daemon.api._app import MAX_WEBSOCKETS, create_app
+from labd.daemon.api._app import MAX_WEBSOCKETS, create_app, served_routes
 from labd.daemon.api._link import ControlLink, ControlRefused, ControlUnavailable
 from labd.daemon.api._process import run_api_process
 
@@ -16,4 +16,5 @@ __all__ = [
     "ControlUnavailable",
     "create_app",
     "run_api_process",
+    "served_routes",
 ]

@@ -22,6 +22,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
+from starlette.routing import BaseRoute
 
 from labd import __version__
 from labd.core import shipped_data_dir
@@ -43,6 +44,16 @@ WEB_DIR = shipped_data_dir("web")  # found in a wheel too
 
 #: Bodies are commands: the largest is a run start with 64 KiB of metadata.
 MAX_BODY_BYTES = 256 * 1024
+
+
+def served_routes(app: FastAPI) -> list[BaseRoute]:
+    """Every route ``app`` serves, its routers' included.
+
+    FastAPI keeps an included router as one entry of ``app.routes``, so a walk of that list
+    alone misses every route of labd's routers.
+    """
+    own = [route for route in app.routes if getattr(route, "path", None) is not None]
+    return own + [route for router in ROUTERS for route in router.routes]
 
 
 def create_app(settings: Settings, port: ControlPort, profile: Profile | None = None, *,
