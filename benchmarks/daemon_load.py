@@ -1,10 +1,10 @@
 """Load and soak benchmark of `labd serve`: WebSocket clients, setpoint and gain changes.
 
 Run by hand:
-  .venv/bin/python benchmarks/daemon_load.py                 # 60 s, sim, 10 clients (issue 4)
+  .venv/bin/python benchmarks/daemon_load.py                 # 60 s, sim, 10 clients
   .venv/bin/python benchmarks/daemon_load.py --soak          # 600 s, emulated, 20 clients,
                                                              # one slow, gains every second,
-                                                             # recorded (issue 6)
+                                                             # recorded
 Reports the loop's own period error, compute time and sensor-to-actuator latency (p50/p99/max
 from GET /api/status), overruns, the ticks rehearsed before their deadline and the garbage
 collections run between ticks, the messages each client received, the daemon's resident
@@ -67,7 +67,7 @@ async def reader(url: str, stop: asyncio.Event, counts: list[int], index: int,
 
 async def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--soak", action="store_true", help="the 10-minute soak of issue 6")
+    parser.add_argument("--soak", action="store_true", help="the 10-minute soak")
     parser.add_argument("--seconds", type=float)
     parser.add_argument("--clients", type=int)
     parser.add_argument("--slow-clients", type=int)
@@ -154,11 +154,11 @@ async def main() -> None:
           f"{changes} setpoint/gain changes")
     print(f"ticks {ticks} ({ticks / elapsed:.2f} Hz), overruns {timing['overruns']}; the "
           f"control process used {100 * control_cpu:.1f} % of a core")
-    if "rehearsed" in timing:  # since issue 12 (Daemon.rehearse, SlackCollector)
+    if "rehearsed" in timing:  # Daemon.rehearse, SlackCollector
         print(f"rehearsed {timing['rehearsed']} ticks, {timing['not_rehearsed']} not (too little "
               f"time left); collections between ticks (gen 0, 1, 2) {timing['gc_between_ticks']}")
     for key in ("period_error_ms", "compute_ms", "latency_ms", "plant_step_ms"):
-        if key not in timing:  # plant_step_ms: the sim profile, since issue 12's last round
+        if key not in timing:  # plant_step_ms: the sim profile only
             continue
         v = timing[key]
         print(f"{key:16s} p50 {v['p50']:.3f}  p99 {v['p99']:.3f}  max {v['max']:.3f}")

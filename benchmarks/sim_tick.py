@@ -11,7 +11,7 @@ and max of ``advance`` alone, twice:
   control process takes it). Other processes run in between and evict the caches, so on a
   shared machine this is what a tick costs the loop without a rehearsal;
 - paced and rehearsed: ``SimRig.rehearse`` (the same compiled step on a scratch copy of the
-  state) 2 ms before each deadline, as the daemon's loop does since issue 12.
+  state) 2 ms before each deadline, as the daemon's loop does.
 
 And, for comparison, the previous ROS2 stepping (five 5 ms sub-steps of the zero-order-hold
 regulator model, ten ROS2 steps per tick), back to back.
@@ -50,7 +50,7 @@ def run(rig: SimRig, ticks: int, period: float, paced: bool,
         if paced:
             time.sleep(period - SPIN_S)
             deadline = time.perf_counter() + SPIN_S
-            if rehearsed:  # as the daemon's loop does since issue 12 (Daemon.rehearse)
+            if rehearsed:  # as the daemon's loop does (Daemon.rehearse)
                 rig.rehearse((k + 1) * period)
             while time.perf_counter() < deadline:
                 pass

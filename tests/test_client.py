@@ -305,7 +305,7 @@ def test_the_scripting_guides_blocking_example_runs(
     assert abs(rows[-1]["theta"] - math.pi / 8) < 0.05
 
 
-# -- issue 16: async client, telemetry, runs that cannot be left recording, open loop --------
+# -- async client, telemetry, runs that cannot be left recording, open loop --------
 
 
 async def test_the_async_client_follows_the_telemetry_tick_by_tick(

@@ -12,7 +12,7 @@ Every Python process of the run (the benchmark, `labd serve`, the emulated bench
   callback for 32 ms, and ``watchdog itself late`` when the probe's own 5 ms sleep took 25.
 
 It patches asyncio's Handle._run, so it slows what it measures a little: use it to find a
-stall, not to report timing. (Used for the issue 6 soak: README, "soak".)
+stall, not to report timing. (Used by the daemon_load soak.)
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ period and advances ``x`` by one step; the offline simulator instead integrates 
 together with the plant (the paper's simulations use continuous full-state feedback; with
 its gains the derivative term acting on the light tip link makes a mode near -7e4 1/s, so a
 sampled version needs a fast loop: about 50 kHz with exact thetadot, 250 Hz behind the
-daemon's 8 Hz thetadot filter, by issue 12's linearisation).
+daemon's 8 Hz thetadot filter, by the linearised loop's analysis).
 """
 
 from __future__ import annotations

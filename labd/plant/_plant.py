@@ -213,7 +213,7 @@ class Plant:
     def rehearse_lagged(self, u_start: float, u_target: float, lag_s: float, dt: float) -> None:
         """``step_lagged``'s compiled call on a scratch copy of the state; changes nothing.
 
-        The daemon's loop runs it just before a tick (issue 12), so that the tick's own step
+        The daemon's loop runs it just before a tick, so that the tick's own step
         finds the code and data in the CPU's caches. Raises as ``step_lagged`` would.
         """
         if self.integrator == "rodas3":
@@ -225,7 +225,7 @@ class Plant:
         """``step_lagged`` computed on a scratch copy of the state, to :meth:`adopt` later.
 
         The sim rig computes the plant's motion until the next tick in the slack between
-        ticks (issue 12); the tick then only adopts it. Changes nothing; raises as
+        ticks; the tick then only adopts it. Changes nothing; raises as
         ``step_lagged`` would. Adopted on the same state, the result is the one
         ``step_lagged`` with the same arguments gives, to the bit.
         """

@@ -1,4 +1,4 @@
-"""The dashboard shows saturation and unreachable setpoints while they last (issue 11)."""
+"""The dashboard shows saturation and unreachable setpoints while they last."""
 
 from __future__ import annotations
 

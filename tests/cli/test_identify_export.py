@@ -4,7 +4,7 @@ The identification's open-loop runs (statics and steps) are recorded by the daem
 profile's own moment_per_bar_n_m and damping are what it must find. The export of those runs
 is read back with the ``mcap`` library.
 
-The shipped sim profile has the paper's 10 ms regulators (issue 17). Fitted with the chain's
+The shipped sim profile has the paper's 10 ms regulators. Fitted with the chain's
 own dynamics, identify finds D0 there too (3.03e-5 +- 0.13e-5 for 3e-5, by hand), but the
 tracker's noise leaves a standard error of about 4 %; behind 50 ms regulators it is about 2 %,
 so the test runs the same profile with 50 ms, where its 3 % bound on the error means something.

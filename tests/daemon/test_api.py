@@ -52,7 +52,7 @@ async def wait_for(api: httpx.AsyncClient, predicate, timeout_s: float = 5.0) ->
 
 
 async def test_status_has_what_the_dashboard_needs(api) -> None:
-    # The sim plant's step runs between ticks (issue 12), timed apart from the tick's compute.
+    # The sim plant's step runs between ticks, timed apart from the tick's compute.
     status = await wait_for(api, lambda s: s["timing"]["ticks"] > 2
                             and s["timing"].get("plant_step_ms", {}).get("max", 0) > 0)
     for key in ("state", "simulated", "profile", "controller", "setpoint", "measurement",

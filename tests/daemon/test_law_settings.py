@@ -1,4 +1,4 @@
-"""Law settings that are not gains (issue 17): where (29)'s estimate xi starts at arming.
+"""Law settings that are not gains: where (29)'s estimate xi starts at arming.
 
 ``"bumpless"`` (the default) starts xi at the measured rest pose's balance; ``"zero"`` at 0,
 which with ``alpha = 0`` is (29) without its compensation term (the paper's "u~ = 0").

@@ -262,7 +262,7 @@ async def test_a_stalled_loop_counts_its_missed_ticks_records_them_and_does_not_
 def test_a_rehearsed_tick_commands_and_measures_exactly_what_an_unrehearsed_one_does(
     law: str,
 ) -> None:
-    # The loop rehearses every tick just before its deadline to warm the caches (issue 12):
+    # The loop rehearses every tick just before its deadline to warm the caches:
     # two twins, one rehearsed (twice) before each tick, must stay identical to the bit,
     # through a setpoint ramp, a disturbance's onset inside a tick, and the slew limit.
     from labd.model import Disturbance
@@ -295,7 +295,7 @@ def test_a_rehearsed_tick_commands_and_measures_exactly_what_an_unrehearsed_one_
 
 def test_the_sim_plant_stepped_between_ticks_gives_the_tick_what_it_would_compute() -> None:
     # The loop steps the sim plant right after a tick, under the command just written, and
-    # the next tick only adopts it (issue 12: the tick's compute is then the daemon's own,
+    # the next tick only adopts it (the tick's compute is then the daemon's own,
     # as on the bench). A twin that steps in the tick must stay identical to the bit,
     # through an e-stop between ticks (which must win over the step computed ahead), a
     # re-arm, a disturbance, a tip mass and a late tick (deadline jumped: nothing to adopt).

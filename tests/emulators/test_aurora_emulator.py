@@ -441,7 +441,7 @@ def test_scikit_surgerynditracker_sees_a_missing_sensor_as_nan() -> None:
     assert all(math.isnan(v) for v in frame["tracking"][0])
 
 
-# -- as unkind as the unit: speed, COMM, breaks, latencies, settling, SROM (issue 13) ----------
+# -- as unkind as the unit: speed, COMM, breaks, latencies, settling, SROM ----------------------
 
 
 class LatencyClock(FakeClock):

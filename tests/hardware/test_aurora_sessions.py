@@ -1,4 +1,4 @@
-"""Sessions in a row against an emulator as unkind as the unit (issue 13).
+"""Sessions in a row against an emulator as unkind as the unit.
 
 The emulator hears the host only at its own line speed, keeps its speed and mode between
 sessions, takes its real time for INIT, PINIT, TSTART and resets (here at a twentieth,

@@ -1,6 +1,6 @@
 """Hostile loads on a real `labd serve`, loopback only, each bounded in count and time.
 
-Each load of issue 10's table: the e-stop still answers, the load is refused with a reason or
+Each load of the overload table: the e-stop still answers, the load is refused with a reason or
 bounded, and the loop keeps ticking in its own process. `benchmarks/overload.py` runs the
 heavy versions and measures missed ticks and e-stop latency.
 """

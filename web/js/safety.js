@@ -1,4 +1,4 @@
-// Safety and record health, shown while they last (issue 11): input saturation, theta
+// Safety and record health, shown while they last: input saturation, theta
 // outside the profile's envelope, setpoints the chambers cannot hold, and a run that stopped
 // being written (disk full, folder deleted, read-only). Reads GET /api/status once a second.
 import * as api from "./api.js";
