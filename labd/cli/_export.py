@@ -2,7 +2,7 @@
 
 - topic ``/labd/tick``: one JSON message per recorded tick (schema ``labd.Tick``, a JSON
   Schema of the row: each column typed as the recorder's row defines it, i.e. as the
-  :class:`~labd.daemon.Snapshot` field it records: text, integer, boolean or number; the
+  :class:`~labd.runs.Snapshot` field it records: text, integer, boolean or number; the
   triples as arrays, the terms of u under ``u_terms``), logged at the tick's time;
 - topic ``/labd/events``: each event (setpoint, gains, arm, faults, ...) as a
   ``foxglove.Log`` message, faults and e-stops at level ERROR, overruns WARNING;

@@ -54,7 +54,7 @@ class _Series:
 def render_run_figures(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
     """Draw the run in ``run_dir`` into ``out_dir/panels.png`` (default ``run_dir/figures``).
 
-    Returns the files written. Raises :class:`~labd.daemon.RunNotFound` if ``run_dir`` is not
+    Returns the files written. Raises :class:`~labd.runs.RunNotFound` if ``run_dir`` is not
     a run folder and :class:`EmptyRun` if it has no samples. A run still being recorded is
     drawn as far as it has been flushed. The PNG is replaced atomically.
     """

@@ -70,7 +70,7 @@ _STATUS_PERIOD_S = 0.2  # the text panel changes at 5 Hz: per-frame text lags th
 
 
 class VizSnapshot(Protocol):
-    """What the view reads from a tick: the attributes of ``labd.daemon.Snapshot`` it uses.
+    """What the view reads from a tick: the attributes of ``labd.runs.Snapshot`` it uses.
 
     Angles in rad; ``q`` the simulated plant's joint angles (``None`` on the bench);
     ``estimate`` the law's disturbance estimate read as ``estimate_kind`` says

@@ -21,7 +21,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from served import Served
 
 from labd.cli._export import layout_path
-from labd.daemon import read_samples
+from labd.runs import read_samples
 
 pytestmark = pytest.mark.timeout(240)
 JSON_TYPES = {"string": str, "integer": int, "boolean": bool, "array": list, "object": dict}
