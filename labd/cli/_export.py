@@ -39,7 +39,11 @@ def layout_path() -> Path:
 def register(subparsers: Any) -> None:
     """Add the ``export`` sub-command."""
     export = subparsers.add_parser(
-        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures")
+        "export", help="write a recorded run as MCAP (for Foxglove): ticks, events, figures",
+        description="Writes a recorded run as one MCAP file, the format Foxglove opens: every "
+        "tick on /labd/tick, the events on /labd/events (faults and e-stops as errors), the "
+        "robot in 3D on /labd/tf and /labd/scene, the run's metadata and figures as "
+        "attachments; prints where the Foxglove layout that shows it all is.")
     export.add_argument("run", help="run id (under the data folder) or a run folder's path")
     export.add_argument("--mcap", type=Path, required=True, metavar="FILE",
                         help="the MCAP file to write")

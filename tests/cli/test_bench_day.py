@@ -97,8 +97,9 @@ def test_a_bench_day_from_the_shell(idle: Served, runtime: Path, tmp_path: Path)
     assert line.endswith("bench day")
     vented = run("estop")
     assert vented.startswith("ESTOP: ") and "through the control socket" in vented
-    status = idle.status()
-    assert status["state"] == "ESTOP" and status["command"]["pressures_bar"] == [0.0] * 3
+    # Vented past the API: its status shows the latch from the control process's next push.
+    status = idle.wait(lambda s: s["state"] == "ESTOP", 5.0, "the e-stop in the status")
+    assert status["command"]["pressures_bar"] == [0.0] * 3
     assert run("estop", "reset").strip() == "IDLE"
     assert idle.status()["state"] == "IDLE"
 
@@ -161,8 +162,9 @@ def test_labd_estop_finds_the_daemon_from_another_working_copy(
         assert result.returncode == 0, result.stderr
         socket_path = idle.data_dir.absolute() / "control.sock"
         assert result.stdout.startswith("ESTOP: ") and str(socket_path) in result.stdout
-        status = idle.status()
-        assert status["state"] == "ESTOP" and status["command"]["pressures_bar"] == [0.0] * 3
+        # The API serves the control process's newest status: it shows the latch a tick later.
+        status = idle.wait(lambda s: s["state"] == "ESTOP", 5.0, "the e-stop in the status")
+        assert status["command"]["pressures_bar"] == [0.0] * 3
         idle.http.post("/api/estop/reset").raise_for_status()
 
 
@@ -183,7 +185,7 @@ def test_labd_estop_falls_back_to_the_door_then_to_the_api(idle: Served, runtime
     assert result.returncode == 0, result.stderr
     assert "through the e-stop port http://127.0.0.1:" in result.stdout
     assert f"the control socket {nowhere}" in result.stderr  # what failed, and why
-    assert idle.status()["state"] == "ESTOP"
+    idle.wait(lambda s: s["state"] == "ESTOP", 5.0, "the door's e-stop in the status")
     idle.http.post("/api/estop/reset").raise_for_status()
 
     closed = f"http://127.0.0.1:{free_port()}/api/estop"

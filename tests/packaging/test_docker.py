@@ -170,7 +170,8 @@ def test_the_image_builds_from_a_clean_context_and_serves(tmp_path: Path) -> Non
     frozen = subprocess.run([str(workdir / ".venv/bin/python"), "-m", "pip", "freeze", "--all"],
                             capture_output=True, text=True, check=True).stdout.splitlines()
     installed = {(canonicalize_name(name), version) for name, _, version in
-                 (line.partition("==") for line in frozen if "==" in line)
+                 (line.partition("==") for line in frozen
+                  if "==" in line and not line.startswith(("#", "-e ")))
                  if canonicalize_name(name) not in ("pip", "labd")}
     assert installed == {(name, pin.version) for name, pin in applicable("headless").items()}
     # The image's venv has no viser: the 3D view is the optional extra.

@@ -139,10 +139,12 @@ def test_the_token_is_compared_in_constant_time(monkeypatch) -> None:
         return original(a, b)
 
     monkeypatch.setattr(hmac, "compare_digest", spy)
+    # The check reads the session's token from the app the request reached.
+    request = type("Request", (), {"app": in_process_app(Settings(token=SECRET, viz=False))})()
     with pytest.raises(HTTPException) as refused:
-        check(credentials=type("Credentials", (), {"credentials": "guess"})())
+        check(request, credentials=type("Credentials", (), {"credentials": "guess"})())
     assert refused.value.status_code == 401
-    check(credentials=type("Credentials", (), {"credentials": SECRET})())
+    check(request, credentials=type("Credentials", (), {"credentials": SECRET})())
     assert compared == [(b"guess", SECRET.encode()), (SECRET.encode(), SECRET.encode())]
 
 

@@ -82,7 +82,11 @@ def test_silent_connections_at_the_open_file_limit_cannot_lock_out_the_estop(tmp
                 silent.append(s)
             # The control process's own port is out of the flood's reach altogether.
             assert door_vents(door)["state"] == "ESTOP"
-            assert daemon.http.post("/api/estop/reset").status_code == 200
+            # The guard makes room under a flood by closing the oldest idle keep-alive
+            # connection, which is this test's own client's: the reset goes on a new one.
+            with httpx.Client(base_url=daemon.url, headers=daemon.http.headers,
+                              timeout=5.0) as fresh:
+                assert fresh.post("/api/estop/reset").status_code == 200
             time.sleep(0.5)  # let the server take them all in
             estop_answers(daemon)
             status = daemon.status()
