@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +29,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+
+from labd.core import control_socket_path
 
 __all__ = [
     "MAX_METADATA_BYTES",
@@ -401,22 +402,6 @@ def decode_from_control(line: bytes) -> Telemetry | StatusUpdate | Reply | None:
     if isinstance(status, dict):
         return StatusUpdate(status)
     return None
-
-
-def control_socket_path(data_dir: Path) -> Path:
-    """Where the control process of ``data_dir`` listens (``labd estop`` looks there too).
-
-    ``<data_dir>/control.sock``, or a short path under the temporary folder when that one is
-    longer than a Unix socket's address allows (108 bytes).
-    """
-    path = Path(data_dir).absolute() / "control.sock"
-    if len(os.fsencode(path)) < 100:
-        return path
-    import hashlib
-    import tempfile
-
-    digest = hashlib.sha256(os.fsencode(path)).hexdigest()[:16]
-    return Path(tempfile.gettempdir()) / f"labd-{os.getuid()}-{digest}.sock"
 
 
 def ask_control(socket_path: Path, op: str, client: str | None = None,
