@@ -1,4 +1,4 @@
-"""Issue 16's dashboard: gains filled in per law, feedback and faults that stay in view, the
+"""The dashboard's workflow: gains filled in per law, feedback and faults that stay in view, the
 legend following the law, and finished runs overlaid with their spread. (The state badge
 when the daemon is unreachable: test_dashboard's restart test.)"""
 
@@ -9,6 +9,7 @@ import math
 import statistics
 import time
 
+import numpy
 import pytest
 from browser_support import Daemon, wait_until
 from playwright.sync_api import Page, expect
@@ -113,13 +114,7 @@ def test_finished_runs_overlay_on_one_chart_with_their_spread(
             step = next(b["t"] for a, b in itertools.pairwise(rows)
                         if b["theta_d"] != a["theta_d"])
             aligned.append(([r["t"] - step for r in rows], [r["theta"] for r in rows]))
-    start = max(max(times[0] for times, _ in aligned), -1.0)
-    x = start + math.ceil((1.0 - start) / 0.025 - 1e-9) * 0.025  # the chart's grid point
-    at_1s = []
-    for times, theta in aligned:
-        i = next(k for k, t in enumerate(times) if t >= x)
-        f = (x - times[i - 1]) / (times[i] - times[i - 1])
-        at_1s.append(theta[i - 1] + f * (theta[i] - theta[i - 1]))
+    at_1s = [float(numpy.interp(1.0, times, theta)) for times, theta in aligned]
     shown = float(chart.get_attribute("data-std1s") or "nan")
     assert shown == pytest.approx(statistics.stdev(at_1s), rel=0.02, abs=1e-4)
     assert 0 < float(chart.get_attribute("data-max-std") or "nan") < 0.2

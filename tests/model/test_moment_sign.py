@@ -1,4 +1,4 @@
-"""Issue 12.6: three chambers can push either way in a plane; the daemon's laws still use u >= 0.
+"""Three chambers can push either way in a plane; the daemon's laws still use u >= 0.
 
 The inverse of (1) delivers a moment of the other sign in the same plane (the chambers on the
 far side push). The daemon's laws keep ``u >= 0`` all the same, because their feedback is the

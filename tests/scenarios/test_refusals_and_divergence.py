@@ -101,7 +101,7 @@ def test_reproduce_counts_a_diverged_run_as_a_failure(tmp_path, capsys) -> None:
 
 
 def test_the_fig2_pid_at_the_default_limit_stays_finite_and_agrees_with_radau(tmp_path) -> None:
-    # Issue 12: with u >= 0 the fixed-step ROS2 blew up to NaN here and reported success.
+    # With u >= 0 the fixed-step ROS2 blew up to NaN here and reported success.
     text = scenario_text(1.0).replace("u_min = -inf", "u_min = 0.0")
     scenario = load_scenario(write(tmp_path, text))
     fast = run_scenario(scenario)

@@ -44,7 +44,14 @@ function interp(xs, ys, x) {
   return span > 0 ? ys[lo] + ((ys[hi] - ys[lo]) * (x - xs[lo])) / span : ys[lo];
 }
 
-/** Runs aligned at their steps on a common grid: {grid, curves, mean, std}. */
+/** Sample standard deviation of `values`; 0 for fewer than two. */
+function stdev(values) {
+  if (values.length < 2) return 0;
+  const m = values.reduce((a, v) => a + v, 0) / values.length;
+  return Math.sqrt(values.reduce((a, v) => a + (v - m) ** 2, 0) / (values.length - 1));
+}
+
+/** Runs aligned at their steps on a common grid: {aligned, grid, curves, mean, std}. */
 export function overlay(runs, dt = 0.025) {
   const aligned = runs.map((r) => {
     const t0 = stepTime(r);
@@ -52,16 +59,19 @@ export function overlay(runs, dt = 0.025) {
   });
   const start = Math.max(...aligned.map((r) => r.t[0] ?? 0), -1);
   const end = Math.min(...aligned.map((r) => r.t[r.t.length - 1] ?? 0));
+  // Grid points by index, not by adding dt: the samples sit on the same 25 ms ticks, and a summed
+  // grid drifts to either side of them.
   const grid = [];
-  for (let x = start; x <= end + 1e-9; x += dt) grid.push(x);
+  for (let i = 0; start + i * dt <= end + 1e-9; i++) grid.push(start + i * dt);
   const curves = aligned.map((r) => grid.map((x) => interp(r.t, r.theta, x)));
   const mean = grid.map((_, i) => curves.reduce((a, c) => a + c[i], 0) / curves.length);
-  const std = grid.map((_, i) => {
-    if (curves.length < 2) return 0;
-    const m = mean[i];
-    return Math.sqrt(curves.reduce((a, c) => a + (c[i] - m) ** 2, 0) / (curves.length - 1));
-  });
-  return { grid, curves, mean, std };
+  const std = grid.map((_, i) => stdev(curves.map((c) => c[i])));
+  return { aligned, grid, curves, mean, std };
+}
+
+/** Spread across runs of theta at `s` seconds after their steps; NaN where a run has no sample. */
+export function spreadAt(aligned, s) {
+  return stdev(aligned.map((r) => interp(r.t, r.theta, s)));
 }
 
 /** Draw the overlay on `canvas`; returns a one-line summary. */
@@ -75,7 +85,7 @@ export function drawOverlay(canvas, ids, data) {
   const ctx = canvas.getContext("2d");
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
   ctx.clearRect(0, 0, w, h);
-  const { grid, curves, mean, std } = data;
+  const { aligned, grid, curves, mean, std } = data;
   if (!grid.length) return "the runs do not overlap in time";
   const finite = curves.flat().filter(Number.isFinite);
   let lo = Math.min(0, ...finite);
@@ -117,7 +127,7 @@ export function drawOverlay(canvas, ids, data) {
   ctx.stroke();
   ctx.setLineDash([]);
   const worst = Math.max(...std.filter(Number.isFinite));
-  const at = (s) => std[grid.findIndex((x) => x >= s)];
+  const at = (s) => spreadAt(aligned, s);
   const summary = `${ids.length} runs · std of θ at 1 s ${fmt(at(1))} rad, at 2 s ${fmt(at(2))} rad,`
     + ` largest ${fmt(worst)} rad`;
   canvas.dataset.runs = String(ids.length);
