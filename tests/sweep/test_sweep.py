@@ -223,6 +223,12 @@ def test_resume_skips_what_finished_and_refuses_another_sweep(tmp_path, capsys) 
     assert "different sweep" in capsys.readouterr().err
 
 
+def _ctrl_c_as_at_a_terminal() -> None:
+    # A shell without job control starts background commands with SIGINT ignored, and Python
+    # then keeps it ignored: a suite run that way would send its Ctrl-C into the void.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_keeps_finished_rows_and_resume_finishes_the_rest(tmp_path) -> None:
     out = tmp_path / "sweep"
     alphas = [str(a) for a in range(5, 21)]
@@ -233,7 +239,8 @@ def test_ctrl_c_keeps_finished_rows_and_resume_finishes_the_rest(tmp_path) -> No
     # when the signal lands (Python handles it only once the compiled call returns, the case
     # that used to come back as an error row). Sixteen of them: the signal sent after the
     # first row lands seconds before the last would end, even on a machine faster than ours.
-    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=_ctrl_c_as_at_a_terminal)
     try:
         journal = out / "rows.jsonl"
         wait_for(lambda: journal.exists() and journal.read_text().count("\n") >= 1, 60,
