@@ -31,3 +31,6 @@ def test_a_short_chaos_soak_breaks_no_invariant(tmp_path: Path, board: str) -> N
     assert report.estop_latencies_s and report.estops_unanswered == 0, report.summary()
     # Runs whose folder the soak deleted are not judged: at least one other must have been.
     assert report.runs_checked >= 1 and report.telemetry_messages > 1000, report.summary()
+    # Both processes' memory is in the figures the benchmark writes.
+    figures = report.summary()
+    assert figures["control_rss_max_mb"] > 0 and figures["api_rss_max_mb"] > 0, figures

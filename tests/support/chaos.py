@@ -211,6 +211,14 @@ class Report:
                         for k, n in sorted(during.items())})
         figures.update({f"telemetry_closed_{k}": n
                         for k, n in sorted(self.telemetry_closes.items())})
+        for role in ("control", "api"):
+            # A restart is a new process: growth is each process's own, the size the largest seen.
+            sampled = [m for name, m in self.memory_mb.items() if name.split()[0] == role]
+            if sampled:
+                figures[f"{role}_processes_sampled"] = len(sampled)
+                figures[f"{role}_rss_max_mb"] = round(max(m["max"] for m in sampled), 1)
+                figures[f"{role}_growth_max_mb"] = round(
+                    max(m["max"] - m["first"] for m in sampled), 1)
         return figures
 
     def slow_estops(self) -> list[Estop]:
