@@ -60,7 +60,7 @@ export function overlay(runs, dt = 0.025) {
   const start = Math.max(...aligned.map((r) => r.t[0] ?? 0), -1);
   const end = Math.min(...aligned.map((r) => r.t[r.t.length - 1] ?? 0));
   // Grid points by index, not by adding dt: the samples sit on the same 25 ms ticks, and a summed
-  // grid drifts to either side of them.
+  // grid can drift off them in the last bits.
   const grid = [];
   for (let i = 0; start + i * dt <= end + 1e-9; i++) grid.push(start + i * dt);
   const curves = aligned.map((r) => grid.map((x) => interp(r.t, r.theta, x)));
