@@ -224,7 +224,8 @@ def test_labd_estop_with_a_long_data_folder_finds_its_short_socket(tmp_path: Pat
             result = labd("estop", "--data-dir", str(deep), runtime=elsewhere, cwd=tmp_path)
             assert result.returncode == 0, result.stderr
             assert "through the control socket" in result.stdout
-            assert daemon.status()["state"] == "ESTOP"
+            # Vented past the API: its status shows the latch from the control process's next push.
+            daemon.wait(lambda s: s["state"] == "ESTOP", 5.0, "the e-stop in the status")
 
 
 def test_identify_takes_url_as_the_other_commands_do(idle: Served, runtime: Path,
