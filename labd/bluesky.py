@@ -82,6 +82,7 @@ class LabdBench(StandardReadable, Movable[float], Stoppable):
         self._status_lock = asyncio.Lock()
         self._setpoint = 0.0
         self._engine_estopped = False  # set by an abort or halt; cleared by stage()
+        self._moves: set[asyncio.Task[Any]] = set()  # under way on the RunEngine's loop
         with self.add_children_as_readables(StandardReadableFormat.HINTED_UNCACHED_SIGNAL):
             self.theta, _ = soft_signal_r_and_setter(
                 float, units="rad", getter=self._reader(_theta))
@@ -119,6 +120,10 @@ class LabdBench(StandardReadable, Movable[float], Stoppable):
     @AsyncStatus.wrap
     async def set(self, value: float) -> None:
         """Move the setpoint to ``value`` [rad]; done once theta has settled there."""
+        move = asyncio.current_task()
+        if move is not None:  # for close() to cancel
+            self._moves.add(move)
+            move.add_done_callback(self._moves.discard)
         tolerance = await self.tolerance.get_value()
         hold = await self.settle_time.get_value()
         timeout = await self.move_timeout.get_value()
@@ -191,8 +196,20 @@ class LabdBench(StandardReadable, Movable[float], Stoppable):
         self.watch(RE)
 
     def close(self) -> None:
-        """Close the connections to the daemon (on the RunEngine's loop, where they live)."""
-        call_in_bluesky_event_loop(self._client.close())
+        """Cancel a move still under way, then close the connections to the daemon.
+
+        A halted plan leaves its move running on the RunEngine's loop, where the
+        connections live; it cannot finish once they are closed. Requests in flight (a
+        disarm among them) get their answers first.
+        """
+        async def close() -> None:
+            moves = [task for task in self._moves if not task.done()]
+            for task in moves:
+                task.cancel()
+            await asyncio.gather(*moves, return_exceptions=True)
+            await self._client.close()
+
+        call_in_bluesky_event_loop(close())
 
 
 def _theta(status: dict[str, Any]) -> float:

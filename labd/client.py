@@ -748,6 +748,9 @@ class AsyncLabdClient:
         self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(token, name),
                                        timeout=timeout_s, transport=transport, verify=self._tls)
         self.poll_s = poll_s
+        self._closing = False
+        self._in_flight = 0
+        self._none_in_flight: Any = None  # an asyncio.Event, made by close() when it must wait
 
     @property
     def base_url(self) -> str:
@@ -755,7 +758,18 @@ class AsyncLabdClient:
         return str(self._http.base_url)
 
     async def close(self) -> None:
-        """Close the connection pool."""
+        """Close the connection pool, once the requests in flight have their answers.
+
+        Each request is bounded by ``timeout_s``. Closing the pool under a request that is
+        still connecting would leave that connection's socket open behind it.
+        """
+        import asyncio
+
+        self._closing = True
+        if self._in_flight:
+            if self._none_in_flight is None:
+                self._none_in_flight = asyncio.Event()
+            await self._none_in_flight.wait()
         await self._http.aclose()
 
     async def __aenter__(self) -> Self:
@@ -837,6 +851,8 @@ class AsyncLabdClient:
         import websockets.asyncio.client  # here: only telemetry pays for loading it
         import websockets.exceptions
 
+        if self._closing:
+            raise RuntimeError("this AsyncLabdClient is closed: make a new one")
         url = _telemetry_url(self._http.base_url, every)
         try:
             connection = await websockets.asyncio.client.connect(
@@ -955,13 +971,21 @@ class AsyncLabdClient:
         return _parse_events(await self.file(run_id, "events.jsonl"))
 
     async def _do(self, call: _Call[T]) -> T:
-        with _transport_errors(self._http.base_url):
-            try:
-                response = await self._http.request(call.method, call.path, json=call.body)
-            except _CONNECTION_DROPPED:
-                if not call.idempotent:  # it may have run: the caller decides
-                    raise
-                response = await self._http.request(call.method, call.path, json=call.body)
+        if self._closing:
+            raise RuntimeError("this AsyncLabdClient is closed: make a new one")
+        self._in_flight += 1
+        try:
+            with _transport_errors(self._http.base_url):
+                try:
+                    response = await self._http.request(call.method, call.path, json=call.body)
+                except _CONNECTION_DROPPED:
+                    if not call.idempotent:  # it may have run: the caller decides
+                        raise
+                    response = await self._http.request(call.method, call.path, json=call.body)
+        finally:
+            self._in_flight -= 1
+            if not self._in_flight and self._none_in_flight is not None:
+                self._none_in_flight.set()
         return call.reply(response)
 
 

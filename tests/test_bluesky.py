@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import gc
 import math
 import threading
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from bluesky import RunEngine
 from bluesky.plans import list_scan
+from bluesky.run_engine import call_in_bluesky_event_loop
 from bluesky.utils import RunEngineInterrupted
 from served import TOKEN, Served
 
@@ -106,3 +110,24 @@ def test_an_abort_or_a_halt_estops_the_robot(
     assert status["state"] == "ESTOP"
     assert status["command"]["pressures_bar"] == [0.0, 0.0, 0.0]
     assert status["command"]["voltages_v"] == [0.0, 0.0, 0.0]
+
+
+def test_closing_the_bench_mid_move_cancels_the_move_and_leaks_no_socket(
+    served: Served, engine: tuple[RunEngine, LabdBench]
+) -> None:
+    _, bench = engine
+
+    async def start_a_move() -> Any:
+        return bench.set(0.4)  # IDLE: theta stays put, so the move waits to settle
+
+    move = call_in_bluesky_event_loop(start_a_move())
+    served.wait(lambda s: s["setpoint"]["theta_rad"] == 0.4, 5.0, "the move's setpoint")
+    assert not move.done
+    gc.collect()  # what earlier tests left behind is not this test's
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        bench.close()
+        gc.collect()
+    assert move.done and not move.success
+    assert isinstance(move.exception(), asyncio.CancelledError)
+    assert [str(w.message) for w in caught if issubclass(w.category, ResourceWarning)] == []

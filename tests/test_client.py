@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import ast
+import asyncio
 import contextlib
+import gc
 import json
 import math
 import os
@@ -11,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -353,6 +356,24 @@ async def test_the_async_client_records_and_waits_for_the_figure(
                     break
         finished = await alab.stop_run(wait_for_figure_s=60)
         assert FIGURE in finished["files"]
+
+
+async def test_closing_the_async_client_answers_the_requests_in_flight_and_leaks_no_socket(
+    served: Served, lab: LabdClient
+) -> None:
+    gc.collect()  # what earlier tests left behind is not this test's
+    alab = AsyncLabdClient(served.url, token=TOKEN)
+    requests = [asyncio.create_task(alab.status()) for _ in range(3)]
+    await asyncio.sleep(0)  # one turn of the loop, not a wait: each request is now connecting
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        await alab.close()
+        statuses = await asyncio.gather(*requests)
+        gc.collect()
+    assert [status["state"] for status in statuses] == ["IDLE"] * 3
+    assert [str(w.message) for w in caught if issubclass(w.category, ResourceWarning)] == []
+    with pytest.raises(RuntimeError, match="closed"):
+        await alab.status()
 
 
 def test_a_block_that_raises_leaves_no_run_recording_and_the_robot_vented(
