@@ -250,6 +250,7 @@ class Soak:
         self.windows: list[Window] = []
         self.injections: list[Injection] = []
         self.quiet_until = 0.0  # the operator does not arm before a window's close
+        self.estopping = False  # nor while e-stops are being sent
         self.pids: set[int] = set()
         self.memory: dict[int, list[float]] = {}
         self.roles: dict[int, str] = {}
@@ -331,7 +332,7 @@ class Soak:
         while not self.stop.is_set():
             status = await self._status(api)
             now = time.time()
-            if status is not None and now >= self.quiet_until:
+            if status is not None and now >= self.quiet_until and not self.estopping:
                 state = status.get("state")
                 with contextlib.suppress(httpx.HTTPError):
                     if state == "IDLE":
@@ -472,10 +473,17 @@ class Soak:
             detail = f"pid {pid}"
         elif kind.name in ("estop", "estop_storm"):
             count = 1 if kind.name == "estop" else 30
-            wall, latencies = await self._estops(api, count)
+            wall, latencies, reached = await self._estops(api, count)
             answered = [s for s in latencies if s is not None]
             self.report.estop_latencies_s += answered
             self.report.estops_unanswered += len(latencies) - len(answered)
+            if not reached:
+                # Every one found the door of a control process that had gone: nothing to
+                # vent now (the board's watchdog vented when it went), and the next
+                # process, armed afterwards, never heard them.
+                self._record(Injection(kind.name, wall, False, 0.0,
+                                       f"{count} e-stops, none reached a control process"))
+                return
             bound = kind.bound_s + (answered[0] if answered and latencies[0] is not None
                                     else 1.0)
             self._record(Injection(kind.name, wall, True, bound, f"{count} e-stops"))
@@ -502,30 +510,37 @@ class Soak:
             self._close_window(injection.wall + injection.bound_s + SLACK_S, injection.kind)
 
     async def _estops(self, api: httpx.AsyncClient,
-                      count: int) -> tuple[float, list[float | None]]:
+                      count: int) -> tuple[float, list[float | None], int]:
         """E-stops through the control process's own door, each on a fresh connection: when
-        the first was sent, and the latencies of those sent while the control process ran
-        (None: not answered). The judge counts from that first send, not from the decision
-        to send: asking the API for the door's port may take its timeout when it is stopped."""
+        the first was sent, the latencies of those sent while the control process ran
+        (None: not answered), and how many reached a control process. The judge counts from
+        that first send, not from the decision to send: asking the API for the door's port
+        may take its timeout when it is stopped."""
         await self._status(api)
         port = self.door_port  # the last one the status named: the API may be stopped
         latencies: list[float | None] = []
+        reached = 0
         first = time.time()
-        for n in range(count):
-            wall = time.time()
-            if n == 0:
-                first = wall
-            stopped = wall < self.control_stopped_until
-            try:
-                latency = await asyncio.to_thread(self._probe_estop, port) if port else None
-            except DoorClosed:
-                self.report.estops_without_control += 1
-            else:
-                self.report.estops.append(Estop(wall, latency, self._during(wall), stopped))
-                if not stopped:
-                    latencies.append(latency)
-            await asyncio.sleep(0.01)
-        return first, latencies
+        self.estopping = True  # the operator does not arm between them
+        try:
+            for n in range(count):
+                wall = time.time()
+                if n == 0:
+                    first = wall
+                stopped = wall < self.control_stopped_until
+                try:
+                    latency = await asyncio.to_thread(self._probe_estop, port) if port else None
+                except DoorClosed:
+                    self.report.estops_without_control += 1
+                else:
+                    reached += 1
+                    self.report.estops.append(Estop(wall, latency, self._during(wall), stopped))
+                    if not stopped:
+                        latencies.append(latency)
+                await asyncio.sleep(0.01)
+        finally:
+            self.estopping = False
+        return first, latencies, reached
 
     def _probe_estop(self, port: int) -> float | None:
         assert self.probe is not None and self.probe.stdin is not None
@@ -591,7 +606,7 @@ class Soak:
                 except ServeEnded as exc:  # not the soak's failure: labd's, judged
                     self._violation("labd serve stays up", time.time(), str(exc))
             # The last e-stop, answered, ends the judge's last window.
-            wall, latencies = await self._estops(operator, 1)
+            wall, latencies, _ = await self._estops(operator, 1)
             self.report.estop_latencies_s += [s for s in latencies if s is not None]
             self._close_window(wall + TICK_S + SLACK_S, "end")
             self.quiet_until = math.inf
