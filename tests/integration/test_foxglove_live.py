@@ -4,7 +4,6 @@ sees the robot live, in the same messages as the exported file, and foreign page
 
 from __future__ import annotations
 
-import itertools
 import json
 import socket
 import subprocess
@@ -96,9 +95,12 @@ def test_foxglove_sees_the_robot_live_as_the_file_shows_it(tmp_path: Path) -> No
         ticks = summary["ticks"]
         numbers = [t["message"]["tick"] for t in ticks]
         assert numbers == list(range(numbers[0], numbers[0] + 40))  # every tick, none lost
-        period_ns = 1e9 / 40
-        gaps = [b["log_time_ns"] - a["log_time_ns"] for a, b in itertools.pairwise(ticks)]
-        assert all(abs(gap - period_ns) < 1e6 for gap in gaps), gaps
+        # Stamped with each tick's own time on the daemon's clock, not when it was published
+        # (a loaded machine delays the publishing, and the loop's own ticks jitter too).
+        first_t, first_ns = ticks[0]["message"]["t"], ticks[0]["log_time_ns"]
+        for tick in ticks:
+            since_ns = (tick["message"]["t"] - first_t) * 1e9
+            assert tick["log_time_ns"] - first_ns == pytest.approx(since_ns, abs=2e3)
         theta_now = status["measurement"]["theta_rad"]
         for tick in ticks:
             message = tick["message"]
