@@ -92,7 +92,8 @@ async def test_a_stream_of_corrupted_replies_faults(lab: Lab) -> None:
     await lab.wait(lambda s: s["state"] == "FAULT", 2, "FAULT")
     seen = fault_seen(lab, injected)
     assert seen.reason.startswith("tracker: ")
-    assert "CRC" in seen.reason or "c4 a5" in seen.reason, seen.reason
+    # Bad replies bring no new frames: on a loaded machine the stale-frame guard may be first.
+    assert any(why in seen.reason for why in ("CRC", "c4 a5", "no new frame")), seen.reason
     assert seen.detected_after_s < 0.3
     assert tracker.stats.crc_errors + tracker.stats.protocol_errors >= 3
     assert await board_vents(lab, seen) < 0.1  # the 0 V frame reaches the board
